@@ -5,14 +5,98 @@
 Same aircraft equations as the plant (Eq 1, 2 with lift, drag, residual thrust, nose-wheel rolling
 resistance), but every back wheel delivers F_b = mu* N_b, with N_b from Eq 1 using sum(mu) = n mu*.
 No wheel or EMA dynamics: this is the best any anti-skid law could do with the same tyre curve, i.e. the
-reference for `ideal_stop_distance_m`. Integrated by Heun's method at cfg.dt, stop detected at cfg.v_stop
-(linear interpolation); returns (inf, inf) if the aircraft has not stopped within cfg.t_max.
+reference for `ideal_stop_distance_m`.
+
+Exact, in closed form: with the wheels loaded N_b and N_f are both proportional to the net weight
+mg - q_L v^2, so the deceleration is -(alpha + beta v^2) with constants per runway segment (and per regime:
+airborne above the lift-off speed, where only drag and thrust act). With u = v^2, du/dx = -2 (alpha + beta u)
+is linear: u(x) = (u0 + alpha/beta) exp(-2 beta x) - alpha/beta, and the time is the integral of
+dv / (alpha + beta v^2) (atan / atanh / 1/v forms). The roll is marched from one breakpoint to the next
+(segment boundary, lift-off speed, v_stop). Returns (inf, inf) if the aircraft never stops or not within
+cfg.t_max. `ideal_stop_numeric` integrates the same model step by step (the test reference).
 """
 from __future__ import annotations
 
 import math
 
 from plant_sim.config import PlantConfig
+
+
+def _coefficients(cfg: PlantConfig, mu_star: float, airborne: bool) -> tuple[float, float]:
+    """(alpha, beta) with dv/dt = -(alpha + beta v^2)."""
+    qd = 0.5 * cfg.rho_a * cfg.C_D * cfg.S_D
+    if airborne:
+        return -cfg.T / cfg.m, qd / cfg.m
+    ql = 0.5 * cfg.rho_a * cfg.C_L * cfg.S_L
+    af = cfg.a - cfg.f_f * cfg.h
+    share = af / (cfg.n * af + cfg.n * cfg.b + cfg.h * cfg.n * mu_star)     # N_b per newton of net weight
+    k = cfg.f_f * (1.0 - cfg.n * share) + cfg.n * mu_star * share          # retarding force per newton
+    return (k * cfg.m * cfg.g - cfg.T) / cfg.m, (qd - k * ql) / cfg.m
+
+
+def _distance(alpha: float, beta: float, u0: float, u1: float) -> float:
+    """Distance for v^2 to fall from u0 to u1 (u0 >= u1, deceleration positive on the way)."""
+    if abs(beta) < 1e-15:
+        return (u0 - u1) / (2.0 * alpha)
+    c = alpha / beta
+    return math.log((u0 + c) / (u1 + c)) / (2.0 * beta)
+
+
+def _u_after(alpha: float, beta: float, u0: float, dx: float) -> float:
+    if abs(beta) < 1e-15:
+        return u0 - 2.0 * alpha * dx
+    c = alpha / beta
+    return (u0 + c) * math.exp(-2.0 * beta * dx) - c
+
+
+def _time(alpha: float, beta: float, v0: float, v1: float) -> float:
+    """Integral of dv / (alpha + beta v^2) from v1 to v0 (v0 >= v1 > 0, integrand positive)."""
+    if abs(beta) < 1e-15:
+        return (v0 - v1) / alpha
+    if abs(alpha) < 1e-15:
+        return (1.0 / v1 - 1.0 / v0) / beta
+    if alpha > 0 and beta > 0:
+        g = math.sqrt(beta / alpha)
+        return (math.atan(v0 * g) - math.atan(v1 * g)) / math.sqrt(alpha * beta)
+    if alpha > 0:                                   # beta < 0, alpha + beta v^2 > 0 on [v1, v0]
+        g = math.sqrt(-beta / alpha)
+        return (math.atanh(v0 * g) - math.atanh(v1 * g)) / math.sqrt(-alpha * beta)
+    s = math.sqrt(-alpha / beta)                    # alpha < 0 < beta, v > s on [v1, v0]
+    return (math.log((v0 - s) / (v0 + s)) - math.log((v1 - s) / (v1 + s))) / (2.0 * beta * s)
+
+
+def ideal_stop(cfg: PlantConfig, v0: float) -> tuple[float, float]:
+    v0 = float(v0)
+    if v0 < cfg.v_stop:
+        return 0.0, 0.0
+    ql = 0.5 * cfg.rho_a * cfg.C_L * cfg.S_L
+    u_lift = cfg.m * cfg.g / ql if ql > 0 else math.inf
+    u_stop = cfg.v_stop ** 2
+    segments = cfg.runway.segments
+    t, x, u = 0.0, 0.0, v0 * v0
+    for _ in range(4 * len(segments) + 8):          # each piece ends at a breakpoint: finitely many
+        k = max(i for i, s in enumerate(segments) if x >= s.x_start or i == 0)
+        x_next = segments[k + 1].x_start if k + 1 < len(segments) else math.inf
+        airborne = u > u_lift
+        alpha, beta = _coefficients(cfg, segments[k].mu_star, airborne)
+        if alpha + beta * u <= 0.0:
+            return math.inf, math.inf                   # not decelerating here: never stops
+        target = u_lift if airborne else u_stop
+        if alpha + beta * target <= 0.0:
+            return math.inf, math.inf                   # decelerates now, but stalls before the target
+        dx = _distance(alpha, beta, u, target)
+        if x + dx > x_next:                             # the segment ends first
+            dx = x_next - x
+            u_end = _u_after(alpha, beta, u, dx)
+            t += _time(alpha, beta, math.sqrt(u), math.sqrt(max(u_end, 0.0)))
+            x, u = x_next, u_end
+            continue
+        t += _time(alpha, beta, math.sqrt(u), math.sqrt(target))
+        x, u = x + dx, target
+        if not airborne:
+            return (t, x) if t <= cfg.t_max else (math.inf, math.inf)
+        u = math.nextafter(u_lift, 0.0)                 # lift-off speed reached: the wheels load
+    return math.inf, math.inf
 
 
 def _decel(cfg: PlantConfig, v: float, x: float, qd: float, ql: float) -> float:
@@ -25,7 +109,8 @@ def _decel(cfg: PlantConfig, v: float, x: float, qd: float, ql: float) -> float:
     return (cfg.T - qd * v * v - cfg.f_f * nf - cfg.n * mus * nb) / cfg.m
 
 
-def ideal_stop(cfg: PlantConfig, v0: float, dt: float | None = None) -> tuple[float, float]:
+def ideal_stop_numeric(cfg: PlantConfig, v0: float, dt: float | None = None) -> tuple[float, float]:
+    """The same model integrated by Heun's method at `dt` (the reference `ideal_stop` is tested against)."""
     h = cfg.dt if dt is None else dt
     qd = 0.5 * cfg.rho_a * cfg.C_D * cfg.S_D
     ql = 0.5 * cfg.rho_a * cfg.C_L * cfg.S_L

@@ -4,7 +4,7 @@ import math
 import pytest
 
 from plant_sim import CSV_COLUMNS, Plant, load_config, peak
-from plant_sim.ideal import ideal_stop
+from plant_sim.ideal import ideal_stop, ideal_stop_numeric
 from plant_sim.tyre import BURCKHARDT_TABLE, PRESETS, mu_of
 
 CFG = load_config(runway="dry")
@@ -178,6 +178,23 @@ def test_ideal_stop_closed_form_without_aero():
     t, d = ideal_stop(cfg, 30.0)
     assert d == pytest.approx((30.0**2 - cfg.v_stop**2) / (2 * dec), rel=1e-6)
     assert t == pytest.approx((30.0 - cfg.v_stop) / dec, rel=1e-6)
+
+
+@pytest.mark.parametrize("runway, v0, overrides", [
+    ("dry", 72.0, None), ("icy", 72.0, None), ("dry", 30.0, None), ("dry,300:icy", 60.0, None),
+    ("icy,300:dry", 60.0, None), ("dry,400:icy,900:dry", 72.0, None), ("dry", 72.0, {"T": 200.0, "f_f": 0.02}),
+])
+def test_ideal_stop_closed_form_equals_fine_step_integration(runway, v0, overrides):
+    """The exact piecewise solution (airborne, loaded, per runway segment) against Heun at 0.1 ms."""
+    cfg = load_config(runway=runway, overrides=overrides)
+    t, d = ideal_stop(cfg, v0)
+    t_num, d_num = ideal_stop_numeric(cfg, v0, dt=1e-4)
+    assert d == pytest.approx(d_num, rel=2e-6) and t == pytest.approx(t_num, rel=2e-6)
+
+
+def test_ideal_stop_never_stopping_is_infinite():
+    cfg = load_config(runway="dry", overrides={"T": 6000.0})      # thrust above the best braking force
+    assert ideal_stop(cfg, 40.0) == (math.inf, math.inf)
 
 
 def test_ideal_stop_beats_constant_pressure():
