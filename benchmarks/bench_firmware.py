@@ -15,16 +15,21 @@ import firmware.ema as fe
 from tools.closedloop import load_calibration, simulate
 
 
+def snapshot(inputs: dict) -> dict:
+    """A copy of a step's inputs (the node hands every step the same receive buffers, updated in place)."""
+    return {k: dict(v) for k, v in inputs.items()}
+
+
 def record(duration: float = 12.0):
     rec_a, rec_e = [], []
     oa, oe = fa.AbsController.step, fe.EmaController.step
 
     def sa(self, st, inp):
-        rec_a.append(inp)
+        rec_a.append(snapshot(inp))
         return oa(self, st, inp)
 
     def se(self, st, inp):
-        rec_e.append(inp)
+        rec_e.append(snapshot(inp))
         return oe(self, st, inp)
 
     fa.AbsController.step, fe.EmaController.step = sa, se

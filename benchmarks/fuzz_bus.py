@@ -45,7 +45,7 @@ def fuzz_run(out: Path, frames: int, seed: int = 1, per_tick: int = PER_TICK, sp
 
 
 def check(out: Path, summary: dict, wall: float) -> dict:
-    from tools.postprocess import read_columns
+    from tools.campaign.metrics import read_columns
 
     nodes = {n["name"]: n for n in summary["nodes"]}
     run = summary["faults_report"][0]["run"]

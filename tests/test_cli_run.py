@@ -57,6 +57,12 @@ def run_mil(runs_dir, stub_controllers):
     return runs_dir / "MIL"
 
 
+@pytest.fixture(scope="module")
+def run_mil_virtual(runs_dir, stub_controllers):
+    abs_hil_run(runs_dir / "MIL-virtual", "--mil", "-i", "virtual", cal=stub_controllers)
+    return runs_dir / "MIL-virtual"
+
+
 @pytest.fixture(scope="module", params=["bus.asc", "bus.blf"])
 def run_mil_other_log(request, runs_dir, stub_controllers):
     out = runs_dir / f"MIL-{request.param}"
@@ -84,8 +90,14 @@ def test_two_lockstep_runs_give_byte_identical_outputs(run_a, run_b):
 
 @pytest.mark.hil
 def test_mil_gives_the_same_bus_log_as_separate_processes(run_a, run_mil):
-    assert (run_mil / "bus.log").read_bytes() == (run_a / "bus.log").read_bytes()
-    assert (run_mil / "plant.csv").read_bytes() == (run_a / "plant.csv").read_bytes()
+    for name in ("bus.log", "plant.csv", "signals.csv"):
+        assert (run_mil / name).read_bytes() == (run_a / name).read_bytes(), name
+
+
+def test_mil_on_python_can_virtual_gives_the_same_outputs_as_the_in_process_router(run_mil, run_mil_virtual):
+    """The transport only moves frames: the router and python-can's virtual interface give one run."""
+    for name in ("bus.log", "plant.csv", "signals.csv"):
+        assert (run_mil_virtual / name).read_bytes() == (run_mil / name).read_bytes(), name
 
 
 # ------------------------------------------------------------------------------------------ summary
@@ -141,7 +153,7 @@ def test_summary_log_frames_counts_every_logged_frame(run_a):
 def test_summary_log_frames_counts_every_logged_frame_mil(run_mil):
     s = json.loads((run_mil / "summary.json").read_text())
     assert s["log_frames"] == len(frames_of(run_mil / "bus.log"))
-    assert s["transport"] == "virtual" and s["time_mode"] == "lockstep"
+    assert s["transport"] == "inprocess" and s["time_mode"] == "lockstep"
 
 
 # ------------------------------------------------------------------------------------------ bus.log

@@ -18,17 +18,22 @@ ABS_STEP_BOUND_KG = 0.1
 EMA_BOUND_A = 0.01
 
 
+def snapshot(inputs: dict) -> dict:
+    """A copy of a step's inputs (the node hands every step the same receive buffers, updated in place)."""
+    return {k: dict(v) for k, v in inputs.items()}
+
+
 @functools.lru_cache(maxsize=None)
 def recorded(runway: str):
     rec_a, rec_e = [], []
     oa, oe = fa.AbsController.step, fe.EmaController.step
 
     def sa(self, s, i):
-        rec_a.append(i)
+        rec_a.append(snapshot(i))
         return oa(self, s, i)
 
     def se(self, s, i):
-        rec_e.append(i)
+        rec_e.append(snapshot(i))
         return oe(self, s, i)
 
     fa.AbsController.step, fe.EmaController.step = sa, se

@@ -14,7 +14,8 @@ TICK_ACT = DB["SIM_TICK_ACT"]
 
 
 class Recorder:
-    """Controller-shaped stub: remembers its inputs, outputs a value derived from the step count."""
+    """Controller-shaped stub: remembers (a copy of) its inputs, outputs a value derived from the step count.
+    The node hands a step views of its receive buffers, valid during the step (as an ECU's rx buffers)."""
 
     def __init__(self, outputs):
         self.calls = []
@@ -24,7 +25,7 @@ class Recorder:
         return 0
 
     def step(self, state, inputs):
-        self.calls.append(inputs)
+        self.calls.append({k: dict(v) for k, v in inputs.items()})
         return state + 1, self._outputs(state)
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
+
 from tools.frames import BASE_PERIOD_MS, BusDatabase
 
 
@@ -73,18 +75,199 @@ def exact_frame_bits(arbitration_id: int, data: bytes, extended: bool = False, r
     return len(bits) + stuffed + 1 + 2 + 7 + 3                   # CRC delim, ACK slot+delim, EOF, IFS
 
 
+# ---- exact bits of many frames at once (numpy), for the run's measured load -------------------------
+# Bit stuffing as a finite automaton over the unstuffed bit stream: state = last level * 4 + run length - 1
+# (runs 1..4; a fifth equal bit inserts a stuff bit of the other level, which starts a run of 1), 8 = no bit yet.
+
+def _stuff_step(state: int, bit: int) -> tuple[int, int]:
+    if state == 8:
+        return bit * 4, 0
+    level, run = divmod(state, 4)
+    if bit != level:
+        return bit * 4, 0
+    if run + 1 == 4:                          # the fifth equal bit: stuff
+        return (1 - level) * 4, 1
+    return state + 1, 0
+
+
+def _stuff_tables():
+    step1 = np.zeros((9, 2, 2), dtype=np.int64)
+    step8 = np.zeros((9, 256, 2), dtype=np.int64)
+    for state in range(9):
+        for bit in range(2):
+            step1[state, bit] = _stuff_step(state, bit)
+        for byte in range(256):
+            st, n = state, 0
+            for i in range(7, -1, -1):
+                st, k = _stuff_step(st, (byte >> i) & 1)
+                n += k
+            step8[state, byte] = (st, n)
+    return step1, step8
+
+
+def _crc15_table() -> np.ndarray:
+    table = np.zeros(256, dtype=np.int64)
+    for i in range(256):
+        crc = i << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x4599) & 0x7FFF if crc & 0x4000 else (crc << 1) & 0x7FFF
+        table[i] = crc
+    return table
+
+
+_STEP1, _STEP8 = _stuff_tables()
+_CRC_TABLE = _crc15_table()
+
+
+def _bits(values: np.ndarray, width: int) -> np.ndarray:
+    """(n,) integers -> (n, width) bits, most significant first."""
+    shifts = np.arange(width - 1, -1, -1, dtype=np.int64)
+    return (values[:, None] >> shifts) & 1
+
+
+def _header(fid: int, dlc: int, extended: bool, remote: bool) -> list[int]:
+    """SOF, arbitration and control fields of a classic frame, as bits."""
+    if extended:
+        ident = [(fid >> i) & 1 for i in range(28, -1, -1)]
+        bits = [0] + ident[:11] + [1, 1] + ident[11:] + [1 if remote else 0, 0, 0]    # SRR, IDE, RTR, r1, r0
+    else:
+        bits = [0] + [(fid >> i) & 1 for i in range(10, -1, -1)] + [1 if remote else 0, 0, 0]   # RTR IDE r0
+    return bits + [(dlc >> i) & 1 for i in range(3, -1, -1)]
+
+
+def _group_bits(fid: int, dlc: int, extended: bool, remote: bool, data: np.ndarray) -> int:
+    """Total exact wire bits of n frames of one id, DLC and kind; data is (n, dlc) uint8. The header is the same
+    for all of them: its CRC register and stuffing state are computed once, the data bytes and the CRC for
+    all frames at once (table steps of 8 bits)."""
+    n = data.shape[0]
+    head = _header(fid, dlc, extended, remote)
+    crc0, state0, stuff0 = 0, 8, 0
+    for bit in head:
+        top = ((crc0 >> 14) & 1) ^ bit
+        crc0 = ((crc0 << 1) & 0x7FFF) ^ (0x4599 if top else 0)
+        state0, k = _stuff_step(state0, bit)
+        stuff0 += k
+    crc = np.full(n, crc0, dtype=np.int64)
+    state = np.full(n, state0, dtype=np.int64)
+    stuffed = np.full(n, stuff0, dtype=np.int64)
+    if not remote:
+        for j in range(dlc):
+            byte = data[:, j].astype(np.int64)
+            crc = ((crc << 8) & 0x7FFF) ^ _CRC_TABLE[((crc >> 7) ^ byte) & 0xFF]
+            nxt = _STEP8[state, byte]
+            state, stuffed = nxt[:, 0], stuffed + nxt[:, 1]
+    nxt = _STEP8[state, crc >> 7]                      # CRC bits 14..7
+    state, stuffed = nxt[:, 0], stuffed + nxt[:, 1]
+    for i in range(6, -1, -1):                         # CRC bits 6..0
+        nxt = _STEP1[state, (crc >> i) & 1]
+        state, stuffed = nxt[:, 0], stuffed + nxt[:, 1]
+    bits = len(head) + (0 if remote else 8 * dlc) + 15
+    return int(n * (bits + 1 + 2 + 7 + 3) + stuffed.sum())           # CRC delim, ACK slot+delim, EOF, IFS
+
+
+def frames_bits(ids, datas, extended, remote) -> int:
+    """Total exact wire bits of many frames (sequences of id, data bytes, extended flag, remote flag)."""
+    groups: dict[tuple, list[bytes]] = {}
+    for fid, data, ext, rtr in zip(ids, datas, extended, remote):
+        key = (fid, len(data), ext, rtr)
+        group = groups.get(key)
+        if group is None:
+            groups[key] = [data]
+        else:
+            group.append(data)
+    return sum(_bits_of_group(key, datas) for key, datas in groups.items())
+
+
+def _bits_of_group(key: tuple, datas: list[bytes]) -> int:
+    fid, dlc, ext, rtr = key
+    dlc = min(dlc, 8)
+    if dlc:
+        data = np.frombuffer(b"".join([d[:8] for d in datas] if key[1] > 8 else datas), dtype=np.uint8)
+        data = data.reshape(len(datas), dlc)
+    else:
+        data = np.zeros((len(datas), 0), np.uint8)
+    return _group_bits(fid, dlc, bool(ext), bool(rtr), data)
+
+
+class LoadMeter:
+    """Measured load per bus of the frames of a run, as they are logged: a tick's frames are kept as they are
+    (one append) and evaluated in batches with `frames_bits`. Span per bus: first to last timestamp + 1 base
+    tick."""
+
+    BATCH_TICKS = 4000
+
+    def __init__(self) -> None:
+        self.per: dict[str, dict] = {}
+        self._ticks: list[tuple] = []               # (t_own, own [(bus, id, data)], t_frames, frames [Frame])
+        self._groups: dict[tuple, list[bytes]] = {}
+
+    def _span(self, bus: str, t: float) -> None:
+        e = self.per.get(bus)
+        if e is None:
+            self.per[bus] = {"frames": 0, "bits": 0, "t0": t, "t1": t}
+        else:
+            e["t1"] = t
+
+    def add_frame(self, bus: str, fid: int, data: bytes, extended: bool, remote: bool, t: float) -> None:
+        self._add((bus, fid, len(data), extended, remote), data, t)
+
+    def _add(self, key: tuple, data: bytes, t: float) -> None:
+        group = self._groups.get(key)
+        if group is None:
+            self._groups[key] = [data]
+        else:
+            group.append(data)
+        self._span(key[0], t)
+
+    def add_tick(self, t_own: float, own, t_frames: float, frames) -> None:
+        self._ticks.append((t_own, own, t_frames, frames))
+        if len(self._ticks) >= self.BATCH_TICKS:
+            self._flush()
+
+    def add_own(self, own, t: float) -> None:
+        self.add_tick(t, own, t, ())
+
+    def add(self, frames, t: float) -> None:
+        self.add_tick(t, (), t, frames)
+
+    def _flush(self) -> None:
+        groups = self._groups
+        for t_own, own, t_frames, frames in self._ticks:
+            for bus, fid, data in own:
+                key = (bus, fid, len(data), False, False)
+                group = groups.get(key)
+                if group is None:
+                    groups[key] = [data]
+                else:
+                    group.append(data)
+            if own:
+                for bus in {b for b, _f, _d in own}:
+                    self._span(bus, t_own)
+            for f in frames:
+                self._add((f.bus, f.arbitration_id, len(f.data), f.is_extended, f.is_remote), f.data, t_frames)
+        self._ticks.clear()
+        for (bus, fid, dlc, ext, rtr), datas in groups.items():
+            e = self.per[bus]
+            e["bits"] += _bits_of_group((fid, dlc, ext, rtr), datas)
+            e["frames"] += len(datas)
+        groups.clear()
+
+    def result(self, bitrate: int = 1_000_000) -> dict[str, dict]:
+        self._flush()
+        out = {}
+        for bus, e in self.per.items():
+            span = (e["t1"] - e["t0"]) + BASE_PERIOD_MS / 1000.0 if e["t0"] is not None else 0.0
+            out[bus] = {"frames": e["frames"], "bits": e["bits"], "t0": e["t0"], "t1": e["t1"], "duration_s": span,
+                        "load": e["bits"] / (span * bitrate) if span > 0 else 0.0}
+        return out
+
+
 def measured_load(log_path: Path, bitrate: int = 1_000_000) -> dict[str, dict]:
+    """Measured load per channel of any python-can readable log."""
     from tools.canbus import read_log
 
-    per: dict[str, dict] = defaultdict(lambda: {"frames": 0, "bits": 0, "t0": None, "t1": None})
+    meter = LoadMeter()
     for channel, frame in read_log(log_path):
-        entry = per[channel]
-        entry["frames"] += 1
-        entry["bits"] += exact_frame_bits(frame.arbitration_id, frame.data, frame.is_extended, frame.is_remote)
-        entry["t0"] = frame.timestamp if entry["t0"] is None else entry["t0"]
-        entry["t1"] = frame.timestamp
-    for entry in per.values():
-        span = (entry["t1"] - entry["t0"]) + BASE_PERIOD_MS / 1000.0 if entry["t0"] is not None else 0.0
-        entry["duration_s"] = span
-        entry["load"] = entry["bits"] / (span * bitrate) if span > 0 else 0.0
-    return dict(per)
+        meter.add_frame(channel, frame.arbitration_id, frame.data, frame.is_extended, frame.is_remote,
+                        frame.timestamp)
+    return meter.result(bitrate)

@@ -1,12 +1,17 @@
 """Bus server of the default bus (`abs_hil_local` python-can interface): loopback only, no root.
 
-Clients connect to one Unix stream socket and name a channel (one channel = one CAN bus).
-A single-threaded poll loop relays every frame record to every other client of the same
-channel, so all receivers see one total frame order, as on a real bus. Each run starts its
-own server on a socket in its own private directory, so parallel runs never see each other.
+Clients connect to one Unix stream socket and name the channels they use (one channel = one CAN bus;
+a client may use several, as a node on two buses does over one connection). A single-threaded poll loop
+relays every frame record to every other client of the record's channel, so all receivers see one total
+frame order per channel, as on a real bus. Each run starts its own server on a socket in its own private
+directory, so parallel runs never see each other.
 
-This module does not import `can`: it relays fixed-size records (see RECORD) without
-looking inside them. The python-can side is `tools.canbus.LocalBus`.
+Protocol: the client sends ``ABSHIL2 <channel>[,<channel>...] <receive_own 0|1>\\n``; the server answers
+``OK <id> [<id>...]\\n``, one small integer per channel, the same for every client of that channel. Then
+both sides exchange fixed-size records (`RECORD`) whose ``channel`` field is that id. The server reads only
+that field; it never looks inside frames.
+
+This module does not import `can`; the python-can side is `tools.canbus.LocalBus`.
 """
 from __future__ import annotations
 
@@ -17,26 +22,29 @@ import socket
 import struct
 import sys
 
-# timestamp (f64), arbitration id with flags (u32), dlc (u8), flags (u8), pad, data (8 bytes)
-RECORD = struct.Struct("<dIBB2x8s")
-HELLO_MAGIC = b"ABSHIL1"
-MAX_HELLO = 256
+# timestamp (f64), arbitration id with flags (u32), dlc (u8), flags (u8), channel id (u16), data (8 bytes)
+RECORD = struct.Struct("<dIBBH8s")
+CHANNEL_OFFSET = 14                  # byte offset of the channel id in a record (low byte: ids < 256)
+HELLO_MAGIC = b"ABSHIL2"
+MAX_HELLO = 512
+MAX_CHANNELS = 255
 
 
 class _Client:
-    __slots__ = ("sock", "channel", "receive_own", "inbuf", "outbuf", "hello_done")
+    __slots__ = ("sock", "channels", "receive_own", "inbuf", "outbuf", "hello_done")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
-        self.channel = b""
+        self.channels: frozenset[int] = frozenset()
         self.receive_own = False
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.hello_done = False
 
 
-def serve(path: str, ready_fd: int | None = None, on_ready=None) -> None:
-    """Serve until SIGTERM/SIGINT. Writes b'ready\\n' to ready_fd (and calls on_ready) once listening."""
+def serve(path: str, ready_fd: int | None = None, on_ready=None, parent_fd: int | None = None) -> None:
+    """Serve until SIGTERM/SIGINT (or, with `parent_fd`, until that pipe's other end closes: the launcher
+    died). Writes b'ready\\n' to ready_fd (and calls on_ready) once listening."""
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(path)
     listener.listen(64)
@@ -57,8 +65,12 @@ def serve(path: str, ready_fd: int | None = None, on_ready=None) -> None:
 
     poller = select.poll()
     poller.register(listener, select.POLLIN)
+    if parent_fd is not None:
+        poller.register(parent_fd, select.POLLIN | select.POLLHUP)
     clients: dict[int, _Client] = {}
-    record_size = RECORD.size
+    channel_ids: dict[bytes, int] = {}
+    size = RECORD.size
+    listen_fd = listener.fileno()
     try:
         while not stop:
             try:
@@ -67,13 +79,16 @@ def serve(path: str, ready_fd: int | None = None, on_ready=None) -> None:
                 continue
             touched: list[_Client] = []
             for fd, ev in events:
-                if fd == listener.fileno():
+                if fd == listen_fd:
                     conn, _ = listener.accept()
                     conn.setblocking(False)
                     conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
                     clients[conn.fileno()] = _Client(conn)
                     poller.register(conn, select.POLLIN)
                     continue
+                if fd == parent_fd:
+                    stop = True
+                    break
                 client = clients.get(fd)
                 if client is None:
                     continue
@@ -92,26 +107,21 @@ def serve(path: str, ready_fd: int | None = None, on_ready=None) -> None:
                     client.sock.close()
                     del clients[fd]
                     continue
-                if client.hello_done and not client.inbuf and len(data) % record_size == 0:
+                if client.hello_done and not client.inbuf and len(data) % size == 0:
                     chunk = data                   # the usual case: whole records, no copy
                 else:
                     client.inbuf += data
-                    if not client.hello_done and not _read_hello(client):
+                    if not client.hello_done and not _read_hello(client, channel_ids):
                         if client.sock.fileno() < 0:      # a bad hello: the client was dropped
                             poller.unregister(fd)
                             del clients[fd]
                         continue
-                    usable = len(client.inbuf) - len(client.inbuf) % record_size
+                    usable = len(client.inbuf) - len(client.inbuf) % size
                     if not usable:
                         continue
                     chunk = bytes(client.inbuf[:usable])
                     del client.inbuf[:usable]
-                for other in clients.values():
-                    if other.hello_done and other.channel == client.channel and (
-                        other is not client or other.receive_own
-                    ):
-                        other.outbuf += chunk
-                        touched.append(other)
+                _relay(client, chunk, clients.values(), touched)
             for other in touched:
                 if other.outbuf:
                     _flush(other, poller)
@@ -125,7 +135,33 @@ def serve(path: str, ready_fd: int | None = None, on_ready=None) -> None:
             pass
 
 
-def _read_hello(client: _Client) -> bool:
+def _relay(sender: _Client, chunk: bytes, clients, touched: list) -> None:
+    """Append the chunk's records to every other client of their channels (whole chunk where it can)."""
+    used = set(chunk[CHANNEL_OFFSET::RECORD.size])
+    size = RECORD.size
+    parts = None
+    for other in clients:
+        if not other.hello_done or (other is sender and not other.receive_own):
+            continue
+        mine = used & other.channels
+        if not mine:
+            continue
+        if len(mine) == len(used):
+            other.outbuf += chunk
+        else:
+            if parts is None:
+                parts = {}
+                for i in range(0, len(chunk), size):
+                    parts.setdefault(chunk[i + CHANNEL_OFFSET], []).append(chunk[i:i + size])
+            if len(mine) == 1:
+                other.outbuf += b"".join(parts[next(iter(mine))])
+            else:     # keep the chunk's order across the client's channels
+                other.outbuf += b"".join(chunk[i:i + size] for i in range(0, len(chunk), size)
+                                         if chunk[i + CHANNEL_OFFSET] in mine)
+        touched.append(other)
+
+
+def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
     end = client.inbuf.find(b"\n")
     if end < 0:
         if len(client.inbuf) > MAX_HELLO:
@@ -133,12 +169,26 @@ def _read_hello(client: _Client) -> bool:
         return False
     parts = bytes(client.inbuf[:end]).split()
     del client.inbuf[: end + 1]
-    if len(parts) != 3 or parts[0] != HELLO_MAGIC:
+    names = parts[1].split(b",") if len(parts) == 3 else []
+    if len(parts) != 3 or parts[0] != HELLO_MAGIC or not all(names) or parts[2] not in (b"0", b"1"):
         client.sock.close()
         return False
-    client.channel = parts[1]
+    ids = []
+    for name in names:
+        if name not in channel_ids:
+            if len(channel_ids) >= MAX_CHANNELS:
+                client.sock.close()
+                return False
+            channel_ids[name] = len(channel_ids)
+        ids.append(channel_ids[name])
+    client.channels = frozenset(ids)
     client.receive_own = parts[2] == b"1"
     client.hello_done = True
+    try:
+        client.sock.sendall(b"OK " + b" ".join(b"%d" % i for i in ids) + b"\n")
+    except OSError:
+        client.sock.close()
+        return False
     return True
 
 
@@ -152,16 +202,20 @@ def _flush(client: _Client, poller: select.poll) -> None:
         return
     del client.outbuf[:sent]
     # A slow reader gets its backlog later instead of blocking the whole bus.
-    poller.modify(client.sock, select.POLLIN | (select.POLLOUT if client.outbuf else 0))
+    try:
+        poller.modify(client.sock, select.POLLIN | (select.POLLOUT if client.outbuf else 0))
+    except (OSError, ValueError):
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv:
-        print("usage: python -m tools.busserver SOCKET_PATH [READY_FD]", file=sys.stderr)
+        print("usage: python -m tools.busserver SOCKET_PATH [READY_FD [PARENT_FD]]", file=sys.stderr)
         return 2
     ready_fd = int(argv[1]) if len(argv) > 1 else None
-    serve(argv[0], ready_fd)
+    parent_fd = int(argv[2]) if len(argv) > 2 else None
+    serve(argv[0], ready_fd, parent_fd=parent_fd)
     return 0
 
 

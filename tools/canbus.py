@@ -4,9 +4,13 @@ Everything else in the project sees `tools.frames.Frame` tuples, never `can.Mess
 
 - `open_port(spec, name)`: any python-can interface through `can.Bus(...)` (``-i/-c/-b``,
   python-can's config file and environment), wrapped as a `BusPort`.
+- `open_link(specs)`: all buses of one node as one `Link` (frames of every bus in, batches out). On the
+  default bus that is one connection for all the node's channels with records in and out in batches (no
+  `can.Message` on the hot path); elsewhere one python-can bus per channel.
 - `LocalBus`: the default bus, a python-can interface (entry point ``abs_hil_local``) that talks
-  to `tools.busserver` over a Unix socket: loopback only, no root, one total frame order.
-- `LogSink` / `read_log`: python-can's writers and readers (candump ``.log``, ``.asc``, ``.blf``).
+  to `tools.busserver` over a Unix socket: loopback only, no root, one total frame order per channel.
+- `open_log` / `read_log`: candump ``.log`` (tools.buslog, byte for byte python-can's writer), ``.asc`` and
+  ``.blf`` through python-can's writers; any python-can readable log.
 """
 from __future__ import annotations
 
@@ -29,98 +33,75 @@ LOCAL_INTERFACE = "abs_hil_local"
 _EXT_FLAG = 0x80000000
 _RTR_FLAG = 0x40000000
 _ERR_FLAG = 0x20000000
+_ID_MASK = 0x1FFFFFFF
+_new_frame = tuple.__new__
 
 
 class LocalBus(can.BusABC):
     """python-can backend of the default bus: frames relayed by `tools.busserver` (Unix socket).
 
-    Options: ``channel`` (bus name, e.g. ``brake``), ``socket`` (server path; default from the
-    ``ABS_HIL_BUS_SOCKET`` environment variable), ``receive_own_messages``.
+    Options: ``channel`` (bus name, e.g. ``brake``; several as a list or ``brake,actuator``: one connection,
+    each received message's ``channel`` names its bus, `send` uses ``msg.channel``), ``socket`` (server path;
+    default from the ``ABS_HIL_BUS_SOCKET`` environment variable), ``receive_own_messages``.
     """
 
-    def __init__(self, channel: str = "brake", socket: str | None = None,
+    def __init__(self, channel="brake", socket: str | None = None,
                  receive_own_messages: bool = False, **kwargs) -> None:
         path = socket or os.environ.get("ABS_HIL_BUS_SOCKET")
         if not path:
             raise can.CanInitializationError(
                 "the abs_hil_local interface needs the bus server's socket: pass socket=PATH "
                 "(--bus-kwargs socket=PATH) or set ABS_HIL_BUS_SOCKET")
+        names = [str(c).strip() for c in (channel if isinstance(channel, (list, tuple)) else str(channel).split(","))]
+        if not names or not all(names) or any(" " in n for n in names):
+            raise can.CanInitializationError(f"abs_hil_local: bad channel {channel!r}: give a name such as brake")
         sock = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
         try:
             sock.connect(path)
+            sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 1 << 20)
+            sock.sendall(b"%s %s %d\n" % (HELLO_MAGIC, ",".join(names).encode(), 1 if receive_own_messages else 0))
+            reply = _read_line(sock, 10.0)
         except OSError as exc:
             sock.close()
             raise can.CanInitializationError(
                 f"no abs-hil bus server at {path} ({exc.strerror}): start one with "
                 f"`abs-hil bus-server {path}` or let `abs-hil run` start it") from exc
-        sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 1 << 20)
-        sock.sendall(b"%s %s %d\n" % (HELLO_MAGIC, str(channel).encode(), 1 if receive_own_messages else 0))
+        parts = reply.split()
+        if len(parts) != len(names) + 1 or parts[0] != b"OK":
+            sock.close()
+            raise can.CanInitializationError(f"{path} is not an abs-hil bus server (it answered {reply[:40]!r})")
+        ids = [int(p) for p in parts[1:]]
         self._sock = sock
         self._buf = bytearray()
         self._pos = 0
-        self.channel_info = f"abs-hil local bus '{channel}' at {path}"
-        self._channel_name = str(channel)
-        super().__init__(channel=channel, **kwargs)
+        self.channel_ids = dict(zip(names, ids))
+        self.channel_names = dict(zip(ids, names))
+        self._default_id = ids[0]
+        self.channel_info = f"abs-hil local bus '{','.join(names)}' at {path}"
+        super().__init__(channel=",".join(names), **kwargs)
 
+    # ---- python-can API -------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.send_many((msg,))
-
-    def send_many(self, msgs) -> None:
-        """Send frames back to back in one write (one bus-server hop for a whole tick's outputs)."""
-        now = time.time()
-        records = []
-        for msg in msgs:
-            arb = msg.arbitration_id
-            if msg.is_extended_id:
-                arb |= _EXT_FLAG
-            if msg.is_remote_frame:
-                arb |= _RTR_FLAG
-            if msg.is_error_frame:
-                arb |= _ERR_FLAG
-            records.append(RECORD.pack(msg.timestamp or now, arb, msg.dlc, 0, bytes(msg.data)))
-        try:
-            self._sock.sendall(b"".join(records))
-        except OSError as exc:
-            raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
+        chan = self.channel_ids.get(str(msg.channel), self._default_id) if msg.channel is not None else self._default_id
+        arb = msg.arbitration_id
+        if msg.is_extended_id:
+            arb |= _EXT_FLAG
+        if msg.is_remote_frame:
+            arb |= _RTR_FLAG
+        if msg.is_error_frame:
+            arb |= _ERR_FLAG
+        self.send_records(RECORD.pack(msg.timestamp or time.time(), arb, msg.dlc, 0, chan, bytes(msg.data)))
 
     def _recv_internal(self, timeout: float | None):
         size = RECORD.size
-        if len(self._buf) - self._pos < size:
-            if self._pos:
-                del self._buf[: self._pos]
-                self._pos = 0
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while len(self._buf) < size:
-                try:
-                    chunk = self._sock.recv(1 << 16, _socket.MSG_DONTWAIT)
-                except (BlockingIOError, InterruptedError):
-                    chunk = None
-                except OSError as exc:
-                    raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
-                if chunk == b"":
-                    raise can.CanOperationError("abs-hil bus server closed the connection")
-                if chunk:
-                    self._buf += chunk
-                    continue
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None, False
-                ready, _, _ = select.select([self._sock], [], [], remaining)
-                if not ready:
-                    return None, False
-        stamp, arb, dlc, _flags, data = RECORD.unpack_from(self._buf, self._pos)
+        if len(self._buf) - self._pos < size and not self._fill(timeout):
+            return None, False
+        stamp, arb, dlc, _flags, chan, data = RECORD.unpack_from(self._buf, self._pos)
         self._pos += size
         msg = can.Message(
-            timestamp=stamp,
-            arbitration_id=arb & 0x1FFFFFFF,
-            is_extended_id=bool(arb & _EXT_FLAG),
-            is_remote_frame=bool(arb & _RTR_FLAG),
-            is_error_frame=bool(arb & _ERR_FLAG),
-            dlc=dlc,
-            data=data[: min(dlc, 8)],
-            channel=self._channel_name,
-            check=False,
-        )
+            timestamp=stamp, arbitration_id=arb & _ID_MASK, is_extended_id=bool(arb & _EXT_FLAG),
+            is_remote_frame=bool(arb & _RTR_FLAG), is_error_frame=bool(arb & _ERR_FLAG), dlc=dlc,
+            data=data[: min(dlc, 8)], channel=self.channel_names.get(chan, str(chan)), check=False)
         return msg, False
 
     def fileno(self) -> int:
@@ -129,6 +110,66 @@ class LocalBus(can.BusABC):
     def shutdown(self) -> None:
         super().shutdown()
         self._sock.close()
+
+    # ---- the hot path: records in and out in batches -----------------------------------------
+    def send_records(self, payload: bytes) -> None:
+        try:
+            self._sock.sendall(payload)
+        except OSError as exc:
+            raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
+
+    def recv_records(self, timeout: float | None) -> memoryview | bytes:
+        """Every whole record available now, waiting up to `timeout` for the first (b"" if none came)."""
+        size = RECORD.size
+        if len(self._buf) - self._pos < size and not self._fill(timeout):
+            return b""
+        end = len(self._buf) - (len(self._buf) - self._pos) % size
+        out = bytes(self._buf[self._pos:end])
+        self._pos = end
+        return out
+
+    def _fill(self, timeout: float | None) -> bool:
+        """Read until at least one whole record is buffered (True) or the timeout passes (False)."""
+        size = RECORD.size
+        if self._pos:
+            del self._buf[: self._pos]
+            self._pos = 0
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while len(self._buf) < size:
+            try:
+                chunk = self._sock.recv(1 << 16, _socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                chunk = None
+            except OSError as exc:
+                raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
+            if chunk == b"":
+                raise can.CanOperationError("abs-hil bus server closed the connection")
+            if chunk:
+                self._buf += chunk
+                continue
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return False
+            ready, _, _ = select.select([self._sock], [], [], remaining)
+            if not ready:
+                return False
+        return True
+
+
+def _read_line(sock: _socket.socket, timeout: float) -> bytes:
+    sock.settimeout(timeout)
+    buf = b""
+    try:
+        while not buf.endswith(b"\n") and len(buf) < 512:
+            chunk = sock.recv(1)
+            if not chunk:
+                break
+            buf += chunk
+    except _socket.timeout:
+        pass
+    finally:
+        sock.settimeout(None)
+    return buf.strip()
 
 
 @dataclass
@@ -145,6 +186,10 @@ class BusSpec:
         return f"{self.interface or 'python-can config'}:{self.channel}"
 
 
+class BusFailure(RuntimeError):
+    """The bus went away under a running node (server died, interface down)."""
+
+
 class BusPort:
     """One open bus as the rest of the project sees it: frames in, frames out, counters."""
 
@@ -156,28 +201,24 @@ class BusPort:
         self.frames_rx = 0
 
     def send(self, arbitration_id: int, data: bytes, timestamp: float = 0.0) -> None:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=arbitration_id > 0x7FF,
-                          timestamp=timestamp, check=False)
-        try:
-            self._bus.send(msg)
-        except can.CanError as exc:
-            raise BusFailure(f"{self.name} bus: send failed: {exc}") from exc
-        self.frames_tx += 1
+        self.send_many([(arbitration_id, data)], timestamp)
 
-    def send_many(self, frames: list[tuple[int, bytes]]) -> None:
-        """Several frames in order; one write where the backend can (the default bus), else one by one."""
-        many = getattr(self._bus, "send_many", None)
-        if many is None:
-            for fid, data in frames:
-                self.send(fid, data)
-            return
-        msgs = [can.Message(arbitration_id=fid, data=data, is_extended_id=fid > 0x7FF, check=False)
-                for fid, data in frames]
+    def send_many(self, frames: list[tuple[int, bytes]], timestamp: float = 0.0) -> None:
+        """Several frames in order; one write on the default bus, else one by one."""
+        bus = self._bus
         try:
-            many(msgs)
+            if isinstance(bus, LocalBus):
+                chan = bus.channel_ids.get(self.name, bus._default_id)
+                now = timestamp or time.time()
+                bus.send_records(b"".join(RECORD.pack(now, fid | (_EXT_FLAG if fid > 0x7FF else 0), len(data), 0,
+                                                      chan, data) for fid, data in frames))
+            else:
+                for fid, data in frames:
+                    bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=fid > 0x7FF,
+                                         timestamp=timestamp, channel=self.log_channel, check=False))
         except can.CanError as exc:
             raise BusFailure(f"{self.name} bus: send failed: {exc}") from exc
-        self.frames_tx += len(msgs)
+        self.frames_tx += len(frames)
 
     def recv(self, timeout: float | None) -> Frame | None:
         try:
@@ -204,8 +245,142 @@ class BusPort:
             pass
 
 
-class BusFailure(RuntimeError):
-    """The bus went away under a running node (server died, interface down)."""
+class Link:
+    """All buses of one node: `send(out)` with out = [(bus, id, data), ...] in order, `recv(timeout)` -> every
+    frame available now (waiting up to `timeout` for the first), in arrival order."""
+
+    buses: tuple[str, ...]
+    log_channels: dict[str, str]
+    frames_tx = 0
+    frames_rx = 0
+
+    def send(self, out, timestamp: float = 0.0) -> None:
+        raise NotImplementedError
+
+    def recv(self, timeout: float) -> list[Frame]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class LocalLink(Link):
+    """The default bus: one connection for all of a node's channels, records in and out in batches."""
+
+    def __init__(self, bus: LocalBus, buses: list[str]) -> None:
+        self._bus = bus
+        self.buses = tuple(buses)
+        self.log_channels = {b: b for b in buses}
+        self._chan = {b: bus.channel_ids[b] for b in buses}
+        self._bus_of = {i: b for b, i in self._chan.items()}
+        self.frames_tx = 0
+        self.frames_rx = 0
+
+    def send(self, out, timestamp: float = 0.0) -> None:
+        if not out:
+            return
+        pack = RECORD.pack
+        chan = self._chan
+        now = timestamp or time.time()
+        try:
+            self._bus.send_records(b"".join([pack(now, fid, len(data), 0, chan[bus], data) for bus, fid, data in out]))
+        except can.CanError as exc:
+            raise BusFailure(f"default bus: send failed: {exc}") from exc
+        self.frames_tx += len(out)
+
+    def recv(self, timeout: float) -> list[Frame]:
+        try:
+            payload = self._bus.recv_records(timeout)
+        except can.CanError as exc:
+            raise BusFailure(f"default bus: receive failed: {exc}") from exc
+        if not payload:
+            return []
+        bus_of = self._bus_of
+        frames = [_new_frame(Frame, (arb & _ID_MASK, data if dlc >= 8 else data[:dlc], dlc, bus_of.get(chan, ""),
+                                     stamp, bool(arb & _EXT_FLAG), bool(arb & _RTR_FLAG), bool(arb & _ERR_FLAG)))
+                  for stamp, arb, dlc, _flags, chan, data in RECORD.iter_unpack(payload)]
+        self.frames_rx += len(frames)
+        return frames
+
+    def fileno(self) -> int:
+        return self._bus.fileno()
+
+    def close(self) -> None:
+        try:
+            self._bus.shutdown()
+        except Exception:  # best effort
+            pass
+
+
+class PortsLink(Link):
+    """Any python-can interface: one bus per channel, read through select() where the backends allow."""
+
+    def __init__(self, ports: dict[str, BusPort]) -> None:
+        self.ports = ports
+        self.buses = tuple(ports)
+        self.log_channels = {b: p.log_channel for b, p in ports.items()}
+        self._order = list(ports.values())
+        filenos = [p.fileno() for p in self._order]
+        self._filenos = filenos if all(fd is not None for fd in filenos) else None
+
+    @property
+    def frames_tx(self) -> int:
+        return sum(p.frames_tx for p in self._order)
+
+    @property
+    def frames_rx(self) -> int:
+        return sum(p.frames_rx for p in self._order)
+
+    def send(self, out, timestamp: float = 0.0) -> None:
+        if not out:
+            return
+        per_bus: dict[str, list] = {}
+        for bus, fid, data in out:
+            per_bus.setdefault(bus, []).append((fid, data))
+        for bus, frames in per_bus.items():
+            self.ports[bus].send_many(frames, timestamp)
+
+    def _drain(self) -> list[Frame]:
+        frames = []
+        for port in self._order:
+            while (frame := port.recv(0.0)) is not None:
+                frames.append(frame)
+        return frames
+
+    def recv(self, timeout: float) -> list[Frame]:
+        frames = self._drain()
+        if frames or timeout <= 0:
+            return frames
+        if self._filenos is not None:
+            ready, _, _ = select.select(self._filenos, [], [], timeout)
+            return self._drain() if ready else []
+        deadline = time.monotonic() + timeout          # backends without fileno: poll in turn
+        while time.monotonic() < deadline:
+            for port in self._order:
+                frame = port.recv(0.0005)
+                if frame is not None:
+                    return [frame] + self._drain()
+        return []
+
+    def close(self) -> None:
+        for port in self._order:
+            port.close()
+
+
+def open_link(specs: dict[str, BusSpec], receive_own: bool = False) -> Link:
+    """The buses of one node (bus name -> spec) as one Link; one default-bus connection where they share a
+    server, else python-can buses."""
+    first = next(iter(specs.values()))
+    sockets = {s.kwargs.get("socket") or os.environ.get("ABS_HIL_BUS_SOCKET") for s in specs.values()}
+    local = all(s.interface == LOCAL_INTERFACE for s in specs.values()) and len(sockets) == 1
+    if local and all(s.channel == name for name, s in specs.items()):
+        kwargs = {k: v for k, v in first.kwargs.items() if k != "receive_own_messages"}
+        try:
+            bus = can.Bus(interface=LOCAL_INTERFACE, channel=list(specs), receive_own_messages=receive_own, **kwargs)
+        except (OSError, can.CanError, ValueError, TypeError) as exc:
+            raise UserError(_explain_open_failure(first, exc)) from exc
+        return LocalLink(bus, list(specs))
+    return PortsLink({name: open_port(spec, name, receive_own) for name, spec in specs.items()})
 
 
 def open_port(spec: BusSpec, name: str, receive_own: bool = False) -> BusPort:
@@ -226,8 +401,7 @@ def open_port(spec: BusSpec, name: str, receive_own: bool = False) -> BusPort:
                         "leave out -i to use the default bus") from exc
     except (OSError, can.CanError, ValueError, TypeError) as exc:
         raise UserError(_explain_open_failure(spec, exc)) from exc
-    log_channel = spec.channel if spec.interface != LOCAL_INTERFACE else name
-    return BusPort(name, bus, str(log_channel))
+    return BusPort(name, bus, str(spec.channel))
 
 
 def _explain_open_failure(spec: BusSpec, exc: BaseException) -> str:
@@ -266,8 +440,8 @@ def virtual_spec(channel: str) -> BusSpec:
     return BusSpec(interface="virtual", channel=channel)
 
 
-class LogSink:
-    """python-can's writer chosen by file suffix (.log candump -L, .asc, .blf); frames in, lines out."""
+class VectorLogSink:
+    """python-can's .asc/.blf writers (Vector formats number their channels: brake = 1, actuator = 2)."""
 
     def __init__(self, path: Path) -> None:
         try:
@@ -278,17 +452,19 @@ class LogSink:
             raise UserError(f"cannot write bus log {path}: {exc.strerror}; pick a writable --out") from exc
         self.path = Path(path)
         self.frames = 0
-        # Vector formats number their channels: brake bus = channel 1, actuator bus = channel 2.
-        self._numbered = self.path.suffix.lower() in (".asc", ".blf")
 
     def write(self, frame: Frame, channel: str, timestamp: float, is_rx: bool = True) -> None:
-        if self._numbered:
-            channel = BUSES.index(frame.bus) if frame.bus in BUSES else 0
         self._writer.on_message_received(can.Message(
             timestamp=timestamp, arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended,
             is_remote_frame=frame.is_remote, is_error_frame=frame.is_error, dlc=frame.dlc, data=frame.data,
-            channel=channel, is_rx=is_rx, check=False))
+            channel=BUSES.index(frame.bus) if frame.bus in BUSES else 0, is_rx=is_rx, check=False))
         self.frames += 1
+
+    def write_tick(self, t_own: float, own, t_replies: float, replies, channels: dict[str, str]) -> None:
+        for bus, fid, data in own:
+            self.write(Frame(fid, data, len(data), bus), channels[bus], t_own, is_rx=False)
+        for frame in replies:
+            self.write(frame, channels[frame.bus], t_replies)
 
     def flush(self) -> None:
         file = getattr(self._writer, "file", None)
@@ -297,6 +473,26 @@ class LogSink:
 
     def close(self) -> None:
         self._writer.stop()
+
+
+def open_log(path: Path):
+    """The bus log writer for `path` by its suffix: .log (candump -L), .asc or .blf."""
+    from tools.buslog import CandumpWriter
+
+    if Path(path).suffix.lower() == ".log":
+        return CandumpWriter(path)
+    return VectorLogSink(path)
+
+
+def python_can_candump_writer(path: Path):
+    """python-can's own candump writer, what tools.buslog.CandumpWriter is tested against."""
+    return can.io.CanutilsLogWriter(str(path))
+
+
+def to_message(frame: Frame, channel: str, timestamp: float, is_rx: bool) -> can.Message:
+    return can.Message(timestamp=timestamp, arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended,
+                       is_remote_frame=frame.is_remote, is_error_frame=frame.is_error, dlc=frame.dlc,
+                       data=frame.data, channel=channel, is_rx=is_rx, check=False)
 
 
 def read_log(path: Path) -> Iterator[tuple[str, Frame]]:

@@ -2,10 +2,11 @@
 
 - `Frame`: one CAN frame (no python-can types outside tools/canbus.py).
 - `BusDatabase`: the DBC loaded once: ids, buses, cycle times, senders, receivers, E2E data IDs.
-- `MessageCodec`: raw-integer encode/decode (cantools, ``scaling=False``) plus the E2E profile 2
-  alive counter and CRC8.
-- `RxValidator`: per-node receive checks (unknown id, DLC, CRC, counter, freshness) with
-  per-message counters folded into one validity flag per message.
+- `MessageCodec`: raw-integer encode/decode plus the E2E profile 2 alive counter and CRC8. The per-tick
+  path uses functions generated once per message from the DBC layout (shifts and masks, the CRC unrolled
+  over the table); `encode_reference`/`decode_reference` are cantools itself, what tests compare them with.
+- `RxValidator`: per-node receive checks (unknown id, DLC, CRC, counter, freshness) with per-message
+  counters folded into one validity flag per message. SecOC checks are `tools.secoc.SecocRx`'s, handed in.
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ DEFAULT_DBC = ROOT / "dbc" / "abs_hil.dbc"
 BUSES = ("brake", "actuator")
 TICK_MESSAGES = {"brake": "SIM_TICK", "actuator": "SIM_TICK_ACT"}
 BASE_PERIOD_MS = 1
+E2E_SIGNALS = ("Crc", "Counter")
 
 
 class Frame(NamedTuple):
@@ -42,17 +44,63 @@ def _crc8_autosar_table() -> tuple[int, ...]:
     return tuple(crccheck.crc.Crc8Autosar.calc([i], initvalue=0) ^ 0xFF for i in range(256))
 
 
-_CRC_TABLE = _crc8_autosar_table()
+CRC_TABLE = _crc8_autosar_table()
 
 
 def crc8_profile2(data: bytes, data_id: int) -> int:
     """E2E profile 2 CRC: CRC8-AUTOSAR over data[1:] then the data ID (as cantools.autosar does)."""
-    table = _CRC_TABLE
+    table = CRC_TABLE
     reg = 0xFF
     for byte in data[1:]:
         reg = table[reg ^ byte]
     reg = table[reg ^ (data_id & 0xFF)]
     return reg ^ 0xFF
+
+
+def _compile(message, length: int, data_id: int, e2e: bool, layout, scales: dict, limits: dict) -> dict:
+    """Per-message encode, encode_physical, decode_into and crc_ok, generated from the DBC layout once (the
+    codec of the hot path: no loop over signals, no per-frame dict but the caller's)."""
+    fields = [f for f in layout if not (e2e and f[0] in E2E_SIGNALS)]
+    enc = ["def encode(raw, counter=0):", "    get = raw.get", "    w = 0"]
+    for name, start, _length, mask, _signed in fields:
+        enc.append(f"    w |= (get({name!r}, 0) & {mask}) << {start}")
+    phys = ["def encode_physical(values, counter=0):", "    get = values.get", "    w = 0"]
+    for name, start, _length, mask, _signed in fields:
+        lo, hi = limits[name]      # MessageCodec.to_raw, inline: nearest raw value, saturated to the width
+        phys += [f"    r = round(get({name!r}, 0.0) / {scales[name]!r})",
+                 f"    w |= (({lo} if r < {lo} else {hi} if r > {hi} else r) & {mask}) << {start}"]
+    crc_lines = []
+    if e2e:
+        enc.append("    c = counter & 15")
+        enc.append("    w |= c << 8")
+        # CRC over bytes 1..n-1 then the data ID + counter, unrolled over the table
+        crc_lines.append("    r = T[255 ^ ((w >> 8) & 255)]")
+        for i in range(2, length):
+            crc_lines.append(f"    r = T[r ^ ((w >> {8 * i}) & 255)]")
+        tail = crc_lines + [f"    w |= T[r ^ (({data_id} + c) & 255)] ^ 255"]
+        enc += tail
+        phys += ["    c = counter & 15", "    w |= c << 8"] + tail
+    enc.append(f"    return w.to_bytes({length}, 'little')")
+    phys.append(f"    return w.to_bytes({length}, 'little')")
+    dec = ["def decode_into(data, out):", "    w = from_bytes(data, 'little')"]
+    for name, start, length_bits, mask, signed in layout:
+        if signed:
+            half = 1 << (length_bits - 1)
+            dec.append(f"    out[{name!r}] = (((w >> {start}) & {mask}) ^ {half}) - {half}")
+        else:
+            dec.append(f"    out[{name!r}] = (w >> {start}) & {mask}")
+    chk = ["def crc(data):"]
+    if e2e:
+        chk.append("    r = T[255 ^ data[1]]")
+        for i in range(2, length):
+            chk.append(f"    r = T[r ^ data[{i}]]")
+        chk.append(f"    return T[r ^ (({data_id} + (data[1] & 15)) & 255)] ^ 255")
+        chk += ["", "def crc_ok(data):", "    return crc(data) == data[0]"]
+    else:
+        chk += ["    return 0", "", "def crc_ok(data):", "    return True"]
+    namespace = {"T": CRC_TABLE, "from_bytes": int.from_bytes}
+    exec("\n".join(enc + [""] + phys + [""] + dec + [""] + chk), namespace)   # noqa: S102 - code built from the DBC above
+    return namespace
 
 
 class MessageCodec:
@@ -64,45 +112,36 @@ class MessageCodec:
         self.frame_id = message.frame_id
         self.length = message.length
         self.cycle_ms = int(message.cycle_time or 0)
+        self.period_ticks = self.cycle_ms // BASE_PERIOD_MS
         self.senders = tuple(message.senders)
         self.receivers = tuple(sorted({r for s in message.signals for r in s.receivers}))
         attrs = message.dbc.attributes if message.dbc else {}
         self.bus = BUSES[int(attrs["Bus"].value)] if "Bus" in attrs else BUSES[0]
         self.data_id = int(attrs["E2EDataId"].value) if "E2EDataId" in attrs else 0
         names = {s.name for s in message.signals}
-        self.e2e = {"Crc", "Counter"} <= names
-        self.signal_names = tuple(s.name for s in message.signals if s.name not in ("Crc", "Counter"))
+        self.e2e = set(E2E_SIGNALS) <= names
+        self.signal_names = tuple(s.name for s in message.signals if s.name not in E2E_SIGNALS)
         self.scales = {s.name: float(s.scale) for s in message.signals}
         self._raw_limits = {s.name: ((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed
                                      else (0, (1 << s.length) - 1)) for s in message.signals}
         self._encode = message.encode
         self._decode = message.decode
-        # Little-endian (Intel) layouts, taken from the DBC, packed with integer shifts: ~5x faster
-        # than the generic codec in the per-tick path; tests check both agree on every message.
-        self._layout = None
+        self.encode = self.encode_reference
+        self.encode_physical = self._encode_physical_reference
+        self.decode_into = self._decode_into_reference
+        self.crc_ok = self._crc_ok_reference
+        self.crc = self._crc_reference
         if all(s.byte_order == "little_endian" for s in message.signals):
-            self._layout = tuple((s.name, s.start, s.length, (1 << s.length) - 1, s.is_signed)
-                                 for s in message.signals)
-
-    def encode(self, raw: dict, counter: int = 0) -> bytes:
-        """Raw signal values (missing ones 0) to payload bytes, with Counter and Crc filled in."""
-        if self._layout is None:
-            return self.encode_reference(raw, counter)
-        word = 0
-        get = raw.get
-        for name, start, _length, mask, _signed in self._layout:
-            word |= (int(get(name, 0)) & mask) << start
-        if self.e2e:
-            word = (word & ~0xFFF) | ((counter & 0xF) << 8)
-        data = bytearray(word.to_bytes(self.length, "little"))
-        if self.e2e:
-            data[0] = crc8_profile2(data, self.data_id + (counter & 0xF))
-        return bytes(data)
+            layout = tuple((s.name, s.start, s.length, (1 << s.length) - 1, s.is_signed) for s in message.signals)
+            compiled = _compile(message, self.length, self.data_id, self.e2e, layout, self.scales, self._raw_limits)
+            self.encode, self.encode_physical, self.decode_into, self.crc_ok, self.crc = (
+                compiled["encode"], compiled["encode_physical"], compiled["decode_into"], compiled["crc_ok"],
+                compiled["crc"])
 
     def encode_reference(self, raw: dict, counter: int = 0) -> bytes:
         """The same as `encode`, by cantools alone (what the fast path is tested against)."""
         values = dict.fromkeys(self.signal_names, 0)
-        values.update(raw)
+        values.update({k: v for k, v in raw.items() if not (self.e2e and k in E2E_SIGNALS)})
         if self.e2e:
             values["Counter"] = counter & 0xF
             values["Crc"] = 0
@@ -110,6 +149,28 @@ class MessageCodec:
         if self.e2e:
             data[0] = crc8_profile2(data, self.data_id + (counter & 0xF))
         return bytes(data)
+
+    def _encode_physical_reference(self, values: dict, counter: int = 0) -> bytes:
+        return self.encode_reference({k: self.to_raw(k, v) for k, v in values.items()}, counter)
+
+    def decode(self, data: bytes) -> dict:
+        """Payload bytes to raw signal values (signed ones sign-extended)."""
+        out: dict = {}
+        self.decode_into(data, out)
+        return out
+
+    def decode_reference(self, data: bytes) -> dict:
+        return self._decode(data, scaling=False, decode_choices=False)
+
+    def _decode_into_reference(self, data: bytes, out: dict) -> None:
+        out.update(self.decode_reference(data))
+
+    def _crc_reference(self, data: bytes) -> int:
+        """Byte 0 of an E2E frame: the profile-2 CRC of the rest (with the data ID + its counter)."""
+        return crc8_profile2(data, self.data_id + (data[1] & 0xF)) if self.e2e else 0
+
+    def _crc_ok_reference(self, data: bytes) -> bool:
+        return not self.e2e or crc8_profile2(data, self.data_id + (data[1] & 0xF)) == data[0]
 
     def to_raw(self, signal: str, value: float) -> int:
         """Physical value to the signal's raw integer, rounded and saturated to its width."""
@@ -120,32 +181,15 @@ class MessageCodec:
     def to_physical(self, signal: str, raw: int) -> float:
         return raw * self.scales[signal]
 
-    def decode(self, data: bytes) -> dict:
-        """Payload bytes to raw signal values (signed ones sign-extended)."""
-        if self._layout is None:
-            return self._decode(data, scaling=False, decode_choices=False)
-        word = int.from_bytes(data, "little")
-        out = {}
-        for name, start, length, mask, signed in self._layout:
-            value = (word >> start) & mask
-            if signed and value >> (length - 1):
-                value -= 1 << length
-            out[name] = value
-        return out
-
-    def decode_reference(self, data: bytes) -> dict:
-        return self._decode(data, scaling=False, decode_choices=False)
-
-    def crc_ok(self, data: bytes) -> bool:
-        return crc8_profile2(data, self.data_id + (data[1] & 0xF)) == data[0]
-
     def due(self, tick: int) -> bool:
-        period = self.cycle_ms // BASE_PERIOD_MS
+        period = self.period_ticks
         return period > 0 and tick % period == 0
 
 
 class BusDatabase:
     """The DBC, loaded once per process."""
+
+    _cache: dict = {}
 
     def __init__(self, path: Path = DEFAULT_DBC) -> None:
         try:
@@ -155,6 +199,14 @@ class BusDatabase:
         self.path = Path(path)
         self.by_id = {m.frame_id: MessageCodec(m) for m in self.db.messages}
         self.by_name = {c.name: c for c in self.by_id.values()}
+
+    @classmethod
+    def shared(cls, path: Path = DEFAULT_DBC) -> "BusDatabase":
+        """One database per process and file (loading and compiling the DBC costs ~50 ms)."""
+        key = str(Path(path).resolve())
+        if key not in cls._cache:
+            cls._cache[key] = cls(path)
+        return cls._cache[key]
 
     def __getitem__(self, name: str) -> MessageCodec:
         return self.by_name[name]
@@ -201,14 +253,19 @@ class E2EConfig:
         return cfg
 
 
-@dataclass
+@dataclass(eq=False)
 class MessageRx:
+    """Receive state of one message at one node. `values` is updated in place by every accepted frame."""
+
     codec: MessageCodec
     last_counter: int | None = None
     last_ok_tick: int | None = None
     values: dict = field(default_factory=dict)
     accepted: int = 0
     rejected: dict = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
+    window_ticks: int = 0                               # freshness: valid this long after the last good frame
+    cycle_ticks: int = 1                                # E2E windows: one per DBC cycle
+    reported: bool = True                               # counted in the node's frames_rejected (else: monitored)
     # E2E state machine (when configured)
     state: str = E2E_INIT
     base_tick: int | None = None
@@ -223,37 +280,52 @@ class MessageRx:
 class RxValidator:
     """Receive checks of one node. A frame is accepted only if its id is known, its DLC matches the
     DBC, and (for E2E messages) its CRC is right and its counter moved on by exactly 1; for SecOC-secured
-    messages (when `secoc` is given) also its MAC and freshness (checked before the counter, so a forged
-    frame never moves the counter state). A message is valid while its last accepted frame is younger
-    than `freshness_cycles` cycles and, with `e2e` given, while its E2E state machine is VALID."""
+    messages (when `secoc`, a `tools.secoc.SecocRx`, is given) also its MAC and freshness (checked before the
+    counter, so a forged frame never moves the counter state). A message is valid while its last accepted
+    frame is younger than `freshness_cycles` of its DBC cycles and, with `e2e` given, while its E2E state
+    machine is VALID."""
 
     def __init__(self, db: BusDatabase, node: str | tuple[str, ...], freshness_cycles: int = 3,
-                 e2e: "E2EConfig | None" = None, secoc=None) -> None:
+                 e2e: "E2EConfig | None" = None, secoc=None, report: tuple[str, ...] | None = None) -> None:
         self.db = db
         self.nodes = (node,) if isinstance(node, str) else tuple(node)
         self.freshness_cycles = freshness_cycles
         self.e2e = e2e
         self.secoc = secoc
+        # `report`: the nodes whose messages count in frames_rejected (default: all of `node`); the others are
+        # checked as a bus monitor does and counted in monitor_rejected.
+        reported = set(self.nodes if report is None else report)
         # Before a message's first good frame its values read as raw 0 (and it is not valid).
-        self.rx = {c.frame_id: MessageRx(c, values={s.name: 0 for s in c.message.signals})
+        self.rx = {c.frame_id: MessageRx(c, values={s.name: 0 for s in c.message.signals},
+                                         window_ticks=max(1, c.period_ticks) * freshness_cycles,
+                                         cycle_ticks=max(1, c.period_ticks),
+                                         reported=bool(reported & set(c.receivers)))
                    for n in self.nodes for c in db.received_by(n)}
+        self.by_name = {e.codec.name: e for e in self.rx.values()}
+        self.known = db.by_id
         self.unknown_ids = 0
         self.error_frames = 0
         self.frames_rejected = 0
-        self._secured = {}          # frame id -> ("in_frame" | "authentic" | "carrier", SecuredPdu)
-        if secoc is not None:
-            for pdu in secoc.pdus.values():
-                if pdu.in_frame:
-                    self._secured[pdu.carrier.frame_id] = ("in_frame", pdu)
-                else:
-                    self._secured[pdu.authentic.frame_id] = ("authentic", pdu)
-                    self._secured[pdu.carrier.frame_id] = ("carrier", pdu)
+        self.monitor_rejected = 0
+        # frame id -> (kind, SecuredPdu): kind "in_frame" | "authentic" | "carrier"
+        self._secured = secoc.secured_ids() if secoc is not None else {}
 
-    def _reject(self, entry: MessageRx, reason: str) -> None:
+    def reject(self, entry: MessageRx, reason: str) -> None:
         entry.rejected[reason] += 1
-        self.frames_rejected += 1
+        if entry.reported:
+            self.frames_rejected += 1
+        else:
+            self.monitor_rejected += 1
 
-    def _counter_reason(self, entry: MessageRx, data: bytes) -> str | None:
+    def record_sent(self, fid: int, data: bytes, tick: int) -> None:
+        """A frame this node sent itself, intact by construction: its values and counter, without the checks."""
+        entry = self.rx.get(fid)
+        if entry is not None:
+            if entry.codec.e2e:
+                entry.last_counter = data[1] & 0xF
+            self.commit(entry, data, tick)
+
+    def counter_reason(self, entry: MessageRx, data: bytes) -> str | None:
         counter = data[1] & 0xF
         last = entry.last_counter
         entry.last_counter = counter
@@ -265,8 +337,8 @@ class RxValidator:
                 return "counter_skipped"
         return None
 
-    def _commit(self, entry: MessageRx, data: bytes, tick: int) -> MessageRx:
-        entry.values = entry.codec.decode(data)
+    def commit(self, entry: MessageRx, data: bytes, tick: int) -> MessageRx:
+        entry.codec.decode_into(data, entry.values)
         entry.last_ok_tick = tick
         entry.accepted += 1
         if self.e2e is not None:
@@ -275,100 +347,47 @@ class RxValidator:
                 entry.next_window = 0
                 entry.state = E2E_VALID
                 entry.transitions.append((tick, E2E_VALID))
-            cyc = max(1, entry.codec.cycle_ms // BASE_PERIOD_MS)
-            entry.ok_windows.add((tick - entry.base_tick) // cyc)
+            entry.ok_windows.add((tick - entry.base_tick) // entry.cycle_ticks)
         return entry
 
     def accept(self, frame: Frame, tick: int) -> MessageRx | None:
         """Check one frame; store its raw values if good. Returns the message state if accepted."""
-        if frame.is_error:
+        fid, data, dlc, _bus, _ts, extended, remote, error = frame
+        if error:
             self.error_frames += 1
             self.frames_rejected += 1
             return None
-        codec = self.db.by_id.get(frame.arbitration_id)
-        if codec is None or frame.is_extended:
-            self.unknown_ids += 1
-            self.frames_rejected += 1
+        entry = self.rx.get(fid)
+        if entry is None or extended:
+            if extended or fid not in self.known:
+                self.unknown_ids += 1
+                self.frames_rejected += 1
+            return None          # a known frame for another node: broadcast bus, not ours to judge
+        codec = entry.codec
+        if remote:
+            self.reject(entry, "flags")
             return None
-        entry = self.rx.get(frame.arbitration_id)
-        if entry is None:
-            return None  # a known frame for another node: broadcast bus, not ours to judge
-        reason = None
-        if frame.is_error or frame.is_remote:
-            reason = "flags"
-        elif frame.dlc != codec.length or len(frame.data) != codec.length:
-            reason = "dlc"
-        elif codec.e2e and not codec.crc_ok(frame.data):
-            reason = "crc"
-        if reason is not None:
-            self._reject(entry, reason)
+        if dlc != codec.length or len(data) != dlc:
+            self.reject(entry, "dlc")
             return None
-        secured = self._secured.get(frame.arbitration_id)
+        if codec.e2e and not codec.crc_ok(data):
+            self.reject(entry, "crc")
+            return None
+        secured = self._secured.get(fid)
         if secured is not None:
-            return self._accept_secured(entry, frame.data, tick, *secured)
+            return self.secoc.accept(self, entry, data, tick, *secured)
         if codec.e2e:
-            reason = self._counter_reason(entry, frame.data)
+            reason = self.counter_reason(entry, data)
             if reason is not None:
-                self._reject(entry, reason)
+                self.reject(entry, reason)
                 return None
-        return self._commit(entry, frame.data, tick)
-
-    def _accept_secured(self, entry: MessageRx, data: bytes, tick: int, kind: str, pdu) -> MessageRx | None:
-        from tools.secoc import read_auth
-
-        if kind == "authentic":                      # held until its cryptographic PDU arrives
-            entry.pending.append(bytes(data))
-            if len(entry.pending) > 4:
-                entry.pending.pop(0)
-                self._reject(entry, "unauthenticated")
-            return None
-        trunc, mac = read_auth(pdu, data)
-        if kind == "in_frame":
-            reason = self.secoc.verify(pdu, pdu.authentic_bytes(data), trunc, mac, tick)
-            if reason is None:
-                reason = self._counter_reason(entry, data)
-            if reason is not None:
-                self._reject(entry, reason)
-                return None
-            return self._commit(entry, data, tick)
-        # carrier of a secured PDU collection: authenticate the newest pending authentic frame it fits
-        auth_entry = self.rx.get(pdu.authentic.frame_id)
-        if auth_entry is None:
-            return None
-        candidates = list(reversed(auth_entry.pending))
-        reason = "mac"
-        matched = None
-        for cand in candidates:
-            r = self.secoc.verify(pdu, cand, trunc, mac, tick)
-            if r is None:
-                matched, reason = cand, None
-                break
-            if r in ("replay", "freshness"):
-                reason = r
-        if matched is None:
-            self._reject(entry, reason)
-            return None
-        for other in auth_entry.pending:
-            if other is not matched:
-                self._reject(auth_entry, "unauthenticated")
-        auth_entry.pending.clear()
-        carrier_reason = self._counter_reason(entry, data)
-        if carrier_reason is not None:
-            self._reject(entry, carrier_reason)
-        else:
-            self._commit(entry, data, tick)
-        auth_reason = self._counter_reason(auth_entry, matched)
-        if auth_reason is not None:
-            self._reject(auth_entry, auth_reason)
-            return None
-        return self._commit(auth_entry, matched, tick)
+        return self.commit(entry, data, tick)
 
     def _run_state_machine(self, entry: MessageRx, tick: int) -> None:
         cfg = self.e2e
         if entry.base_tick is None:
             return
-        cyc = max(1, entry.codec.cycle_ms // BASE_PERIOD_MS)
-        due = (tick - entry.base_tick) // cyc      # windows before this one are complete
+        due = (tick - entry.base_tick) // entry.cycle_ticks      # windows before this one are complete
         if due - entry.next_window > cfg.window + cfg.recovery:   # long silence: everything was an error
             entry.next_window = due - cfg.window
             entry.ok_windows = {w for w in entry.ok_windows if w >= entry.next_window}
@@ -391,19 +410,22 @@ class RxValidator:
                     entry.history.clear()
                     entry.transitions.append((tick, E2E_VALID))
 
-    def valid(self, name: str, tick: int) -> bool:
-        entry = self.rx[self.db[name].frame_id]
-        if entry.last_ok_tick is None:
+    def entry_valid(self, entry: MessageRx, tick: int) -> bool:
+        last = entry.last_ok_tick
+        if last is None:
             return False
         if self.e2e is not None:
-            self._run_state_machine(entry, tick)
+            if (tick - entry.base_tick) // entry.cycle_ticks > entry.next_window:   # a cycle has completed
+                self._run_state_machine(entry, tick)
             if entry.state != E2E_VALID:
                 return False
-        window = max(1, entry.codec.cycle_ms // BASE_PERIOD_MS) * self.freshness_cycles
-        return tick - entry.last_ok_tick <= window
+        return tick - last <= entry.window_ticks
+
+    def valid(self, name: str, tick: int) -> bool:
+        return self.entry_valid(self.by_name[name], tick)
 
     def state(self, name: str) -> str:
-        return self.rx[self.db[name].frame_id].state
+        return self.by_name[name].state
 
     def e2e_report(self) -> dict:
         """Per message: accepted, rejected by reason, E2E state and its transitions (tick, state)."""
@@ -415,13 +437,17 @@ class RxValidator:
         return out
 
     def values(self, name: str) -> dict:
-        return self.rx[self.db[name].frame_id].values
+        return self.by_name[name].values
 
-    def rejected_by_reason(self) -> dict:
+    def rejected_by_reason(self, monitored: bool = False) -> dict:
+        """Rejections by reason: of the reported messages (with unknown ids and error frames), or with
+        `monitored` of the others."""
         total = dict.fromkeys(REJECT_REASONS, 0)
-        total["unknown_id"] = self.unknown_ids
-        total["flags"] += self.error_frames
+        if not monitored:
+            total["unknown_id"] = self.unknown_ids
+            total["flags"] += self.error_frames
         for entry in self.rx.values():
-            for reason, count in entry.rejected.items():
-                total[reason] += count
+            if entry.reported != monitored:
+                for reason, count in entry.rejected.items():
+                    total[reason] += count
         return total

@@ -133,12 +133,12 @@ def preflight(cfg: RunConfig) -> None:
     from tools.nodes import build
 
     load_config(path=cfg.plant_config, runway=cfg.runway)
-    db = BusDatabase()
-    for role in cfg.controller_nodes:
-        build.make_controller_node(role.lower(), cfg, db)
+    db = BusDatabase.shared()
+    for role in cfg.controller_roles:
+        build.make_controller_node(role, cfg, db)
     for name in cfg.buses:
         spec = cfg.bus_spec(name)
-        if spec.interface not in (LOCAL_INTERFACE, "virtual"):
+        if spec.interface not in (LOCAL_INTERFACE, "virtual", "inprocess"):
             open_port(spec, name).close()
 
 
@@ -172,7 +172,7 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     started = time.monotonic()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        for role in [r.lower() for r in cfg.controller_nodes] + list(extra_roles):
+        for role in list(cfg.controller_roles) + list(extra_roles):
             nodes.append(node_class(role, cfg_path, out))
         for node in nodes:
             node.wait_ready(READY_TIMEOUT_S)
@@ -251,9 +251,9 @@ def _stop_all(nodes: list[NodeProcess]) -> None:
 
 def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: str,
                exit_codes: dict[str, int | None], failure: str | None, interrupted: bool) -> dict:
-    """Merge the nodes' stats into summary.json and decode the bus log into signals.csv."""
+    """Merge the nodes' stats (outputs and metrics were computed during the run) into summary.json."""
     stats = {}
-    for role in ["plant"] + [r.lower() for r in cfg.controller_nodes]:
+    for role in ["plant"] + list(cfg.controller_roles):
         path = out / f"node-{role}.json"
         stats[role] = json.loads(path.read_text()) if path.exists() else {"name": role}
     plant = stats["plant"]
@@ -271,6 +271,8 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
             "peak_rss_kb": st.get("peak_rss_kb"),
         })
     first_bus = next(iter(cfg.buses.values()), {})
+    metrics = dict(plant.get("metrics") or {})
+    loop_s = plant.get("loop_wall_s")
     summary = {
         "transport": first_bus.get("interface") or "python-can config",
         "process_mode": transport_mode,
@@ -283,14 +285,20 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
         "sim_time_s": plant.get("sim_time_s"),
         "wall_time_s": round(wall_time_s, 3),
         "realtime_factor": round(plant.get("sim_time_s", 0) / wall_time_s, 3) if wall_time_s > 0 else None,
+        "loop_wall_s": loop_s,
+        "loop_realtime_factor": round(plant.get("sim_time_s", 0) / loop_s, 3) if loop_s else None,
         "stop_time_s": plant.get("stop_time_s"),
         "stop_distance_m": plant.get("stop_distance_m"),
-        "max_slip": plant.get("max_slip"),
-        "max_slip_above_10ms": plant.get("max_slip_above_10ms"),
+        # max_slip: the all-speeds maximum (kept for one release; max_slip_all_speeds says what it is)
+        "max_slip": metrics.get("max_slip_all_speeds"),
+        "max_slip_all_speeds": metrics.get("max_slip_all_speeds"),
+        "max_slip_above_10ms": metrics.get("max_slip_above_10ms"),
+        "max_slip_active": metrics.get("max_slip_active"),
         "deadline_misses": plant.get("deadline_misses", 0),
         "missed_by_node": plant.get("missed_by_node", {}),
         "frames_rejected": sum(n["frames_rejected"] for n in nodes),
         "log_frames": plant.get("log_frames", 0),
+        "signals_rows": plant.get("signals_rows", 0),
         "nodes": nodes,
         "failure": failure,
         "interrupted": interrupted,
@@ -298,11 +306,26 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
     }
     if "jitter" in plant:
         summary["tick_jitter_ms"] = plant["jitter"]
-    from tools import postprocess
-
-    summary.update(postprocess.run_metrics(cfg, out))
+    if plant.get("bus_load"):
+        summary["bus_load"] = plant["bus_load"]
+    if cfg.mode == "ema-bench":
+        summary.update(metrics)
+    else:
+        summary["metrics"] = metrics
+        summary.update(ideal_stop(cfg))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def ideal_stop(cfg: RunConfig) -> dict:
+    """The ideal stop (mu held at mu* whenever loaded, plant_sim.ideal, closed form) of the run's plant."""
+    from plant_sim import load_config
+    from plant_sim.ideal import ideal_stop as ideal
+    from tools.faults import runway_with_jumps
+
+    plant_cfg = load_config(path=cfg.plant_config, runway=runway_with_jumps(cfg.runway, cfg.faults))
+    t_ideal, d_ideal = ideal(plant_cfg, cfg.speed)
+    return {"ideal_stop_time_s": round(t_ideal, 4), "ideal_stop_distance_m": round(d_ideal, 3)}
 
 
 def check_bus_db() -> None:

@@ -1,51 +1,71 @@
-"""MIL: every node in one process on python-can's virtual interface, the same nodes and lockstep tick."""
+"""MIL: every node in one process, the same nodes and lockstep tick as the separate processes
+(tools/nodes/engine.py): on the in-process frame router, or on python-can's virtual interface."""
 from __future__ import annotations
 
+import json
 import os
+import resource
 import time
 from pathlib import Path
 
-from tools.canbus import open_port
-from tools.frames import BusDatabase
+from tools.frames import BUSES, BusDatabase
 from tools.launcher import finish_run, preflight, prepare_out
-from tools.nodes import build, loops
+from tools.nodes import build, engine
 from tools.scenario import RunConfig
+
+INPROCESS = "inprocess"          # RunConfig.buses interface of the in-process router (not a python-can interface)
+
+
+def inprocess_buses() -> dict:
+    return {b: {"interface": INPROCESS, "channel": b, "bitrate": None, "kwargs": {}} for b in BUSES}
+
+
+def build_nodes(cfg: RunConfig, db: BusDatabase, inproc: build.InProcess | None = None):
+    """The plant and the controller nodes of `cfg`, for one process."""
+    controllers = [build.make_controller_node(role, cfg, db, inproc) for role in cfg.controller_roles]
+    plant = build.make_plant_node(cfg, db, {b: b for b in BUSES}, inproc)
+    return plant, controllers
 
 
 def run_mil(cfg: RunConfig) -> dict:
     out = prepare_out(Path(cfg.out))
     preflight(cfg)
     cfg.save(out / "run_config.json")
-    db = BusDatabase()
+    db = BusDatabase.shared()
     started = time.monotonic()
-    controllers = []
-    all_ports = []
-    plant_node = None
+    plant = None
+    controllers: list = []
+    links: list = []
+    loop_s = None
     try:
-        for role in (r.lower() for r in cfg.controller_nodes):
-            node = build.make_controller_node(role, cfg, db)
-            ports = loops.Ports({b: open_port(cfg.bus_spec(b), b) for b in node.buses})
-            controllers.append((node, ports))
-            all_ports.append(ports)
-        plant_ports = loops.Ports({b: open_port(cfg.bus_spec(b), b) for b in ("brake", "actuator")})
-        all_ports.append(plant_ports)
-        channels = {b: b for b in plant_ports.ports}
-        plant_node = build.make_plant_node(cfg, db, channels)
-        loops.run_mil(plant_node, plant_ports, controllers)
-    finally:
-        import json
-        import resource
+        virtual = any(spec.get("interface") == "virtual" for spec in cfg.buses.values())
+        if virtual:
+            from tools.canbus import open_link
 
+            controllers = [build.make_controller_node(role, cfg, db) for role in cfg.controller_roles]
+            pairs = [(node, open_link({b: cfg.bus_spec(b) for b in node.buses})) for node in controllers]
+            plant_link = open_link({b: cfg.bus_spec(b) for b in BUSES})
+            links = [link for _, link in pairs] + [plant_link]
+            plant = build.make_plant_node(cfg, db, {b: b for b in BUSES})     # private channel names: log the buses
+            loop_started = time.monotonic()
+            engine.run_virtual(plant, plant_link, pairs)
+            loop_s = time.monotonic() - loop_started
+        else:
+            plant, controllers = build_nodes(cfg, db, build.InProcess(write_files=True))
+            loop_started = time.monotonic()
+            engine.run_inprocess(plant, controllers)
+            loop_s = time.monotonic() - loop_started
+    finally:
         shared = {"pid": os.getpid(), "cpu_time_s": round(time.process_time(), 3),   # one process for all
-                  "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
-        if plant_node is not None:
-            plant_node.close()
-            (out / "node-plant.json").write_text(json.dumps({**plant_node.stats(), **shared}))
-        for node, _ in controllers:
+                  "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                  "wall_time_s": round(time.monotonic() - started, 3)}
+        if plant is not None:
+            plant.close()
+            (out / "node-plant.json").write_text(json.dumps({**plant.stats(), **shared, "loop_wall_s": loop_s}))
+        for node in controllers:
             (out / f"node-{node.name}.json").write_text(json.dumps({**node.stats(), **shared}))
-        for ports in all_ports:
-            ports.close()
+        for link in links:
+            link.close()
     wall = time.monotonic() - started
-    codes = {"plant": 0, **{node.name: 0 for node, _ in controllers}}
-    summary = finish_run(cfg, out, wall, "mil", codes, None, False)
-    return summary
+    codes = {"plant": 0, **{node.name: 0 for node in controllers}}
+    return finish_run(cfg, out, wall, "mil", codes, None, False)

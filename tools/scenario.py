@@ -41,13 +41,21 @@ class RunConfig:
     faults: list = field(default_factory=list)  # fault injection tables (tools/faults.py, docs/failsafe.md)
     secoc_keys: str | None = None       # SecOC key file (default: keys/secoc_test_keys.toml, TEST keys)
     e2e: dict | None = field(default_factory=lambda: {"window": 10, "max_errors": 2, "recovery": 3})
+    actuator: str = "ema"               # "ema": the EMA node drives the motor; "ideal": EMA bypassed (in-process)
 
     def bus_spec(self, name: str) -> BusSpec:
         return BusSpec(**self.buses[name])
 
     @property
+    def controller_roles(self) -> tuple[str, ...]:
+        """The controller nodes of this run (the plant's peers), in start order."""
+        if self.mode == "ema-bench":
+            return ("siggen", "ema")
+        return ("abs", "actuator") if self.actuator == "ideal" else ("abs", "ema")
+
+    @property
     def controller_nodes(self) -> tuple[str, ...]:
-        return ("SIGGEN", "EMA") if self.mode == "ema-bench" else ("ABS", "EMA")
+        return tuple(r.upper() for r in self.controller_roles)
 
     def validate(self) -> None:
         if self.abs_variant not in ABS_VARIANTS:

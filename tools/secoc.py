@@ -24,7 +24,6 @@ repository's TEST keys.
 """
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,12 +31,9 @@ from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
 from tools.errors import UserError
-from tools.frames import ROOT, BusDatabase, MessageCodec, crc8_profile2
+from tools.frames import ROOT, BusDatabase, MessageCodec
+from tools.tomlio import load_toml
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 DEFAULT_KEYS = ROOT / "keys" / "secoc_test_keys.toml"
 MAC_BITS = 24
@@ -50,15 +46,12 @@ SECOC_REASONS = ("mac", "replay", "freshness", "unauthenticated")
 def load_keys(path: str | Path | None) -> dict[str, bytes]:
     """Keys per authentic PDU name from a TOML file: ``[keys] NAME = "32 hex digits"``."""
     file = Path(path) if path else DEFAULT_KEYS
-    try:
-        data = tomllib.loads(file.read_text())
-    except OSError as exc:
-        raise UserError(f"SecOC key file {file}: {exc.strerror}; give an existing TOML key file "
-                        f"(--secoc-keys), e.g. {DEFAULT_KEYS.relative_to(ROOT)}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"SecOC key file {file} is not valid TOML ({exc})") from exc
+    data = load_toml(file, f"SecOC key file {file} (--secoc-keys; e.g. {DEFAULT_KEYS.relative_to(ROOT)})")
+    table = data.get("keys", {})
+    if not isinstance(table, dict):
+        raise UserError(f"SecOC key file {file}: 'keys' must be a table: write [keys] then NAME = \"32 hex digits\"")
     keys = {}
-    for name, value in dict(data.get("keys", {})).items():
+    for name, value in table.items():
         try:
             key = bytes.fromhex(str(value))
         except ValueError:
@@ -103,9 +96,23 @@ def secured_pdus(db: BusDatabase) -> dict[str, SecuredPdu]:
 
 
 def compute_mac(key: bytes, data_id: int, authentic: bytes, fv: int) -> int:
-    c = cmac.CMAC(algorithms.AES(key))
-    c.update((data_id & 0xFFFF).to_bytes(2, "big") + authentic + (fv & 0xFFFFFFFF).to_bytes(4, "big"))
-    return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
+    return Authenticator(key, data_id)(authentic, fv)
+
+
+class Authenticator:
+    """The truncated AES-CMAC of one secured PDU: key schedule and data ID prefix done once, a copy of the
+    keyed context per MAC (several times cheaper than a new context)."""
+
+    __slots__ = ("_base", "_prefix")
+
+    def __init__(self, key: bytes, data_id: int) -> None:
+        self._base = cmac.CMAC(algorithms.AES(key))
+        self._prefix = (data_id & 0xFFFF).to_bytes(2, "big")
+
+    def __call__(self, authentic: bytes, fv: int) -> int:
+        c = self._base.copy()
+        c.update(self._prefix + authentic + (fv & 0xFFFFFFFF).to_bytes(4, "big"))
+        return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
 
 
 def _place(pdu: SecuredPdu, data: bytes, fv: int, mac: int) -> bytes:
@@ -114,7 +121,7 @@ def _place(pdu: SecuredPdu, data: bytes, fv: int, mac: int) -> bytes:
     buf[pdu.mac_byte:pdu.mac_byte + 3] = mac.to_bytes(3, "little")   # Intel signal: little-endian bytes
     carrier = pdu.carrier
     if carrier.e2e:
-        buf[0] = crc8_profile2(buf, carrier.data_id + (buf[1] & 0xF))
+        buf[0] = carrier.crc(buf)
     return bytes(buf)
 
 
@@ -132,6 +139,7 @@ class SecocTx:
         if missing:
             raise UserError(f"SecOC: no key for {', '.join(missing)} in the key file: add it under [keys]")
         self.keys = {n: keys[n] for n in self.pdus}
+        self.macs = {n: Authenticator(keys[n], p.authentic.data_id) for n, p in self.pdus.items()}
         self.fv = {n: -1 for n in self.pdus}
         self.by_carrier = {p.carrier.name: p for p in self.pdus.values()}
 
@@ -144,14 +152,13 @@ class SecocTx:
         """In-frame: the frame with its freshness and MAC filled in (CRC recomputed)."""
         pdu = self.pdus[name]
         fv = self.next_fv(name, tick)
-        mac = compute_mac(self.keys[name], pdu.authentic.data_id, pdu.authentic_bytes(data), fv)
-        return _place(pdu, data, fv, mac)
+        return _place(pdu, data, fv, self.macs[name](pdu.authentic_bytes(data), fv))
 
     def crypto_pdu(self, name: str, authentic_data: bytes, tick: int, counter: int) -> bytes:
         """Secured PDU collection: the cryptographic PDU authenticating `authentic_data`."""
         pdu = self.pdus[name]
         fv = self.next_fv(name, tick)
-        mac = compute_mac(self.keys[name], pdu.authentic.data_id, authentic_data, fv)
+        mac = self.macs[name](authentic_data, fv)
         base = pdu.carrier.encode({}, counter)
         return _place(pdu, base, fv, mac)
 
@@ -166,10 +173,72 @@ class SecocRx:
         if missing:
             raise UserError(f"SecOC: no key for {', '.join(missing)} in the key file: add it under [keys]")
         self.keys = {n: keys[n] for n in self.pdus}
+        self.macs = {n: Authenticator(keys[n], p.authentic.data_id) for n, p in self.pdus.items()}
         self.window = window
         self.last_fv: dict[str, int | None] = {n: None for n in self.pdus}
         self.by_carrier = {p.carrier.frame_id: p for p in self.pdus.values()}
         self.accepted = dict.fromkeys(self.pdus, 0)
+
+    def secured_ids(self) -> dict[int, tuple[str, SecuredPdu]]:
+        """Frame id -> (kind, pdu) for a RxValidator: "in_frame" (authenticator in the frame itself),
+        "authentic" (held until its cryptographic PDU arrives), "carrier" (the cryptographic PDU)."""
+        out = {}
+        for pdu in self.pdus.values():
+            if pdu.in_frame:
+                out[pdu.carrier.frame_id] = ("in_frame", pdu)
+            else:
+                out[pdu.authentic.frame_id] = ("authentic", pdu)
+                out[pdu.carrier.frame_id] = ("carrier", pdu)
+        return out
+
+    def accept(self, rx, entry, data: bytes, tick: int, kind: str, pdu: SecuredPdu):
+        """The SecOC part of `RxValidator.accept` for a frame with intact DLC and CRC: authenticate, then the
+        E2E counter; returns the accepted message state or None (the reason counted on `rx`)."""
+        if kind == "authentic":                      # held until its cryptographic PDU arrives
+            entry.pending.append(bytes(data))
+            if len(entry.pending) > 4:
+                entry.pending.pop(0)
+                rx.reject(entry, "unauthenticated")
+            return None
+        trunc, mac = read_auth(pdu, data)
+        if kind == "in_frame":
+            reason = self.verify(pdu, pdu.authentic_bytes(data), trunc, mac, tick)
+            if reason is None:
+                reason = rx.counter_reason(entry, data)
+            if reason is not None:
+                rx.reject(entry, reason)
+                return None
+            return rx.commit(entry, data, tick)
+        # carrier of a secured PDU collection: authenticate the newest pending authentic frame it fits
+        auth_entry = rx.rx.get(pdu.authentic.frame_id)
+        if auth_entry is None:
+            return None
+        reason = "mac"
+        matched = None
+        for cand in reversed(auth_entry.pending):
+            r = self.verify(pdu, cand, trunc, mac, tick)
+            if r is None:
+                matched, reason = cand, None
+                break
+            if r in ("replay", "freshness"):
+                reason = r
+        if matched is None:
+            rx.reject(entry, reason)
+            return None
+        for other in auth_entry.pending:
+            if other is not matched:
+                rx.reject(auth_entry, "unauthenticated")
+        auth_entry.pending.clear()
+        carrier_reason = rx.counter_reason(entry, data)
+        if carrier_reason is not None:
+            rx.reject(entry, carrier_reason)
+        else:
+            rx.commit(entry, data, tick)
+        auth_reason = rx.counter_reason(auth_entry, matched)
+        if auth_reason is not None:
+            rx.reject(auth_entry, auth_reason)
+            return None
+        return rx.commit(auth_entry, matched, tick)
 
     def verify(self, pdu: SecuredPdu, authentic: bytes, trunc: int, mac: int, now_tick: int) -> str | None:
         """None if authentic and fresh (and the freshness state moves on), else the reject reason."""
@@ -179,9 +248,8 @@ class SecocRx:
         cand = (ref & ~0xFF) | trunc
         if cand <= ref:
             cand += 256
-        key = self.keys[name]
-        data_id = pdu.authentic.data_id
-        ok = compute_mac(key, data_id, authentic, cand) == mac
+        mac_of = self.macs[name]
+        ok = mac_of(authentic, cand) == mac
         if not ok and last is not None:
             # a sender that restarted (or a receiver that missed more than 256 values): the value with these
             # low bits nearest below now + window, on the synchronised tick, if it is above the last accepted
@@ -189,11 +257,11 @@ class SecocRx:
             near = (top & ~0xFF) | trunc
             if near > top:
                 near -= 256
-            if near > last and near != cand and compute_mac(key, data_id, authentic, near) == mac:
+            if near > last and near != cand and mac_of(authentic, near) == mac:
                 cand, ok = near, True
         if not ok:
             for older in (cand - 256 * j for j in range(1, 9)):
-                if older >= 0 and compute_mac(key, data_id, authentic, older) == mac:
+                if older >= 0 and mac_of(authentic, older) == mac:
                     return "replay"
             return "mac"
         if cand > now_tick + self.window:

@@ -1,7 +1,8 @@
-"""Per-run metrics of a campaign, from the run folder only (plant.csv, signals.csv, summary.json, bus.log).
+"""Per-run metrics of a campaign, from the run folder only (summary.json: the run computed them while it ran,
+tools/runmetrics.py; nothing re-reads its CSV files or bus log).
 
-This module is the one place that defines each campaign metric (the table below, `METRICS`); the trace
-functions are tools/metrics.py's and the bus load is tools/busload.py's ``measured_load``.
+This module is the one place that names each campaign metric (the table below, `METRICS`); the trace
+functions are tools/metrics.py's, the accumulators tools/runmetrics.py's, the bus load tools/busload.py's.
 
 Samples "while braking" are those with weight on wheels and aircraft speed above ``V_MIN_MPS`` (10 m/s,
 as tools/closedloop.py: below it the slip of a slow wheel is ill-conditioned and the ABS hands over to
@@ -10,13 +11,11 @@ the low-speed logic). Slip is the larger of the two back wheels' at each sample.
 from __future__ import annotations
 
 import csv
-import functools
 import json
 import math
-import tomllib
 from pathlib import Path
 
-from tools import metrics as tm
+from tools.tomlio import load_toml
 from tools.scenario import RunConfig
 
 V_MIN_MPS = 10.0
@@ -85,28 +84,12 @@ def names() -> set[str]:
 
 
 # ----------------------------------------------------------------------------- constants of a run
-def abs_runway_limits(abs_cal: dict, runway: str) -> tuple[float | None, float | None]:
-    """(lambda_star, lambda_max) of `runway` in an ABS calibration dict, None where it has none."""
-    table = abs_cal.get("runways", {}).get(runway, {})
-    return table.get("lambda_ref"), table.get("lambda_max")
-
-
 def run_constants(cfg: RunConfig) -> dict:
     from plant_sim import load_config
+    from tools.nodes.build import run_limits
 
     plant_cfg = load_config(path=cfg.plant_config, runway=cfg.runway)
-    consts: dict = {"v0": cfg.speed, "mu_star": plant_cfg.runway.segments[0].mu_star,
-                    "lambda_star": None, "lambda_max": None, "v_cutout": None}
-    if cfg.mode == "run":
-        from tools.nodes.build import CALIBRATION_DIR
-
-        path = Path(cfg.abs_calibration) if cfg.abs_calibration else CALIBRATION_DIR / "abs.toml"
-        if path.exists():
-            cal = tomllib.loads(path.read_text())
-            lam_s, lam_m = abs_runway_limits(cal, cal.get("runway", plant_cfg.runway.segments[0].preset))
-            consts["lambda_star"], consts["lambda_max"] = lam_s, lam_m
-            consts["v_cutout"] = cal.get("logic", {}).get("v_cutout_mps")
-    return consts
+    return {"v0": cfg.speed, "mu_star": plant_cfg.runway.segments[0].mu_star, **run_limits(cfg)}
 
 
 # ----------------------------------------------------------------------------- reading the run folder
@@ -124,91 +107,50 @@ def read_columns(path: Path, columns: list[str]) -> dict[str, list[float]]:
     return out
 
 
-@functools.lru_cache(maxsize=32)
-def _ideal_cached(plant_toml: str, runway: str, v0: float) -> tuple[float, float]:
-    from plant_sim import load_config
-    from plant_sim.ideal import ideal_stop
-
-    overrides = tomllib.loads(plant_toml) if plant_toml else None
-    return ideal_stop(load_config(runway=runway, overrides=overrides), v0)
-
-
-def _ideal(plant_config: str | None, runway: str, v0: float, cache_dir: Path | None) -> tuple[float, float]:
-    """plant_sim.ideal.ideal_stop (about 1 s of CPU), cached per (plant overrides, runway, v0) in memory
-    and, given cache_dir, on disk (shared by a campaign's workers)."""
-    import hashlib
-
-    text = Path(plant_config).read_text() if plant_config else ""
-    key = hashlib.sha1(json.dumps([text, runway, v0]).encode()).hexdigest()[:16]
-    path = Path(cache_dir) / f"ideal-{key}.json" if cache_dir else None
-    if path is not None and path.exists():
-        try:
-            return tuple(json.loads(path.read_text()))
-        except ValueError:
-            pass
-    value = _ideal_cached(text, runway, v0)
-    if path is not None:
-        import os
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}")
-        tmp.write_text(json.dumps(list(value)))
-        os.replace(tmp, path)
-    return value
-
-
 def _nan_to_none(d: dict) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
+# campaign name -> key of the run's metrics block (summary.json "metrics", computed during the run)
+_RUN_METRICS = {"max_slip": "max_slip_above_10ms", "max_slip_active": "max_slip_active",
+                "time_above_lambda_max_s": "time_above_lambda_max_s",
+                "time_above_lambda_max_active_s": "time_above_lambda_max_active_s", "slip_rms_error": "slip_rms_error",
+                "mu_utilisation": "mu_utilisation", "pressure_rms_error_kg": "pressure_rms_error_kg",
+                "pressure_max_error_kg": "pressure_max_error_kg", "phase_lag_ms": "phase_lag_ms",
+                "chattering_p_kg": "chattering_p_kg", "chattering_i_a": "chattering_i_a"}
+# campaign name -> summary.json key of the EMA bench
+_BENCH_METRICS = {"pressure_rms_error_kg": "rms_error_kg", "pressure_max_error_kg": "max_error_kg",
+                  "phase_lag_ms": "phase_lag_ms", "chattering_p_kg": "chattering", "chattering_i_a": "chattering_current_a"}
+
+
 def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
-    """Every metric of METRICS (None where not applicable) and the constants, for one run folder."""
+    """Every metric of METRICS (None where not applicable) and the constants, for one run folder. The run
+    computed them while it ran (summary.json); nothing here re-reads the run's CSV files or its bus log."""
     run_dir = Path(run_dir)
     cfg = RunConfig.load(run_dir / "run_config.json")
     summary = json.loads((run_dir / "summary.json").read_text())
     consts = run_constants(cfg)
     m: dict = {k: None for k in METRICS}
-    m["deadline_misses"] = summary.get("deadline_misses")
-    m["frames_rejected"] = summary.get("frames_rejected")
-    m["sim_time_s"] = summary.get("sim_time_s")
-    m["wall_time_s"] = summary.get("wall_time_s")
+    for key in ("deadline_misses", "frames_rejected", "sim_time_s", "wall_time_s"):
+        m[key] = summary.get(key)
     if summary.get("faults_report"):
         m.update(fault_metrics(summary["faults_report"]))
-    log = run_dir / cfg.log_name
-    if log.exists() and log.suffix == ".log":
-        from tools.busload import measured_load
-
-        for bus, entry in measured_load(log).items():
-            m[f"bus_load_{bus}"] = entry["load"]
-    plant_csv, signals_csv = run_dir / "plant.csv", run_dir / "signals.csv"
-    if not plant_csv.exists():
-        return {**_nan_to_none(m), **consts}
-    p = read_columns(plant_csv, ["t", "v_x", "x", "slip", "slip2", "mu", "mu2", "p_brake", "wow"])
-    if signals_csv.exists():
-        s = read_columns(signals_csv, ["t", "PRESSURE_CMD.PressureCmd", "MOTOR_CMD.CurrentCmd"])
-        n = min(len(s["t"]), len(p["t"]))
-    else:
-        s, n = None, 0
+    for bus, entry in (summary.get("bus_load") or {}).items():
+        m[f"bus_load_{bus}"] = entry["load"]
     if cfg.mode == "run":
-        m.update(_braking_metrics(cfg, p, consts, cache_dir, summary))
-    if s is not None and n > 3:
-        t, ref, act, cmd = p["t"][:n], s["PRESSURE_CMD.PressureCmd"][:n], p["p_brake"][:n], s["MOTOR_CMD.CurrentCmd"][:n]
-        if cfg.mode == "ema-bench":
-            settle = min(EMA_SETTLE_S, 0.3 * t[-1])
-            keep = [k for k in range(n) if t[k] >= settle]
-        else:
-            brk = [k for k in range(n) if p["wow"][k] >= 0.5 and p["v_x"][k] > V_MIN_MPS]
-            keep = list(range(brk[0], brk[-1] + 1)) if brk else []
-        keep = [k for k in keep if math.isfinite(ref[k]) and math.isfinite(cmd[k])]
-        if len(keep) > 3:
-            dt = (t[keep[-1]] - t[keep[0]]) / (len(keep) - 1)
-            tr = tm.tracking_metrics([t[k] for k in keep], [ref[k] for k in keep], [act[k] for k in keep],
-                                     [cmd[k] for k in keep], dt)
-            m["pressure_rms_error_kg"] = tr["rms_error_kg"]
-            m["pressure_max_error_kg"] = tr["max_error_kg"]
-            m["phase_lag_ms"] = tr["phase_lag_ms"]
-            m["chattering_p_kg"] = tr["chattering_p_kg"]
-            m["chattering_i_a"] = tr["chattering_i_a"]
+        run = summary.get("metrics") or {}
+        m["stop_time_s"], m["stop_distance_m"] = summary.get("stop_time_s"), summary.get("stop_distance_m")
+        if m["stop_time_s"] is None:
+            m["stop_distance_m"] = None
+        m["ideal_stop_distance_m"] = summary.get("ideal_stop_distance_m")
+        ideal = m["ideal_stop_distance_m"]
+        if m["stop_distance_m"] is not None and ideal is not None and math.isfinite(ideal) and ideal > 0:
+            m["distance_vs_ideal"] = m["stop_distance_m"] / ideal - 1.0
+        for name, key in _RUN_METRICS.items():
+            m[name] = run.get(key)
+    else:
+        for name, key in _BENCH_METRICS.items():
+            m[name] = summary.get(key)
     return {**_nan_to_none(m), **consts}
 
 
@@ -223,36 +165,3 @@ def fault_metrics(report: list[dict]) -> dict:
     by_reason = report[0]["run"].get("rejected_by_reason", {})
     m["fault_rejected_by_reason"] = ", ".join(f"{k} {v}" for k, v in sorted(by_reason.items()) if v) or None
     return m
-
-
-def _braking_metrics(cfg: RunConfig, p: dict, consts: dict, cache_dir, summary: dict) -> dict:
-    from plant_sim import load_config
-
-    plant_cfg = load_config(path=cfg.plant_config, runway=cfg.runway)
-    t, v, x = p["t"], p["v_x"], p["x"]
-    slip = [max(a, b) for a, b in zip(p["slip"], p["slip2"])]
-    out: dict = {}
-    out.update(tm.stop_metrics(t, v, x, v_stop=plant_cfg.v_stop))
-    if summary.get("ideal_stop_distance_m") is not None:      # the runtime's postprocess computed it already
-        ideal_x = float(summary["ideal_stop_distance_m"])
-    else:
-        _t, ideal_x = _ideal(cfg.plant_config, cfg.runway, float(cfg.speed), cache_dir)
-    out["ideal_stop_distance_m"] = ideal_x
-    if out.get("stop_distance_m") is not None and math.isfinite(ideal_x) and ideal_x > 0:
-        out["distance_vs_ideal"] = out["stop_distance_m"] / ideal_x - 1.0
-    out["max_slip"] = tm.max_slip_above(slip, v, V_MIN_MPS)
-    v_cut = consts.get("v_cutout")
-    if v_cut is not None:
-        out["max_slip_active"] = tm.max_slip_above(slip, v, v_cut)
-    braking = [k for k in range(len(t)) if p["wow"][k] >= 0.5 and v[k] > V_MIN_MPS]
-    lam_s, lam_m = consts.get("lambda_star"), consts.get("lambda_max")
-    if braking and lam_s is not None:
-        out["slip_rms_error"] = tm.rms_error_kg([lam_s] * len(braking), [slip[k] for k in braking])
-    if lam_m is not None:
-        out["time_above_lambda_max_s"] = tm.time_above(t, slip, lam_m, v, V_MIN_MPS)
-        if v_cut is not None:
-            out["time_above_lambda_max_active_s"] = tm.time_above(t, slip, lam_m, v, v_cut)
-    segs = plant_cfg.runway
-    mu_norm = [0.5 * (a + b) / segs.segment_at(xx).mu_star for a, b, xx in zip(p["mu"], p["mu2"], x)]
-    out["mu_utilisation"] = tm.mu_utilisation(mu_norm, [int(w >= 0.5) for w in p["wow"]], 1.0, v, V_MIN_MPS)
-    return out

@@ -25,7 +25,8 @@ def add_run_args(parser) -> None:
     parser.add_argument("--out", default="runs/latest", help="output folder (default runs/latest)")
     parser.add_argument("--realtime", action="store_true", help="follow the monotonic clock instead of lockstep")
     parser.add_argument("--mil", action="store_true",
-                        help="all nodes in one process on python-can's virtual bus (model in the loop)")
+                        help="all nodes in one process (model in the loop), frames on an in-process router "
+                             "(with -i virtual: on python-can's virtual interface)")
     parser.add_argument("--log-name", default="bus.log", help="bus log file name: .log (candump -L), .asc or .blf")
     parser.add_argument("--tick-timeout", type=float, default=2.0,
                         help="lockstep: seconds to wait for the nodes' answers before a missed deadline")
@@ -51,8 +52,13 @@ def resolve_buses(args) -> tuple[dict, bool]:
     """Bus specs for both buses, and whether this run must start its own default-bus server."""
     kwargs = parse_kwargs(args.bus_kwargs)
     if getattr(args, "mil", False):
-        if args.interface:
-            raise UserError("--mil runs every node in one process on python-can's virtual bus: leave out -i")
+        if args.interface not in (None, "virtual"):
+            raise UserError("--mil runs every node in one process on an in-process bus: leave out -i "
+                            "(or give -i virtual for python-can's virtual interface)")
+        if args.interface is None:
+            from tools.mil import inprocess_buses
+
+            return inprocess_buses(), False
         tag = uuid.uuid4().hex[:8]
         return {b: {"interface": "virtual", "channel": f"abs-hil-{tag}-{b}", "bitrate": None, "kwargs": {}}
                 for b in ("brake", "actuator")}, False

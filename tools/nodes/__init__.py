@@ -1,6 +1,7 @@
-"""Node runners: the plant (time owner) and the controller nodes (ABS, EMA, signal generator).
+"""Nodes on the bus: the plant (time owner and bench recorder) and the controller nodes (ABS, EMA, signal
+generator, ideal actuator, intruder).
 
-A node object only turns frames into frames (`handle`, `begin_tick`/`end_tick`); the loops in
-`tools.nodes.loops` own the buses and the clock, so the same nodes run as separate processes
-(SIL, any python-can bus) or all in one process (MIL, python-can's `virtual` interface).
+A node object only turns frames into frames (`handle`, `begin_tick`/`end_tick`); the tick engine
+(`tools.nodes.engine`) owns the buses and the clock, so the same nodes run as separate processes
+(any python-can bus) or all in one process (MIL, the in-process router or python-can's `virtual`).
 """

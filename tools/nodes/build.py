@@ -1,25 +1,38 @@
-"""Build node objects from a RunConfig: calibrations, controllers, the plant and its outputs."""
+"""Build node objects from a RunConfig: calibrations, controllers and their schedules, the plant and its
+recorder. The same builders serve every mode: node processes, MIL, and the in-process loops of tests and
+benches (tools/closedloop.py), which pass calibration dicts, plant overrides and a pilot function instead of
+files."""
 from __future__ import annotations
 
-import sys
+import os
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
-from tools.canbus import LogSink
 from tools.errors import UserError
 from tools.frames import ROOT, BusDatabase
 from tools.nodes.controller_node import ControllerNode
 from tools.nodes.plant_node import PlantNode
+from tools.nodes.schedule import task_schedule
 from tools.scenario import RunConfig
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from tools.tomlio import load_toml
 
 CALIBRATION_DIR = ROOT / "calibration"
 ROLES = ("plant", "abs", "ema", "siggen", "intruder")
-ABS_PERIOD_TICKS = 2
-EMA_PERIOD_TICKS = 1
+
+
+@dataclass
+class InProcess:
+    """What an in-process run gives instead of files (tools/closedloop.py): calibration dicts (already merged),
+    plant overrides, a pilot demand function, and where the recorder's per-tick samples go."""
+
+    abs_calibration: dict | None = None
+    ema_calibration: dict | None = None
+    plant_overrides: dict | None = None
+    pilot: Callable[[float], float] | None = None
+    trace: Callable | None = None
+    write_files: bool = False
+    bench_settle_s: float | None = None
 
 
 def load_calibration(path: str | None, node: str) -> dict:
@@ -28,10 +41,7 @@ def load_calibration(path: str | None, node: str) -> dict:
         if path:
             raise UserError(f"calibration file {file} does not exist: give an existing TOML file")
         return {}
-    try:
-        return tomllib.loads(file.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"calibration file {file} is not valid TOML ({exc}): fix the line it names") from exc
+    return load_toml(file, f"calibration file {file}")
 
 
 def abs_runway(cfg: RunConfig, cal: dict) -> str:
@@ -47,9 +57,24 @@ def abs_runway(cfg: RunConfig, cal: dict) -> str:
                     f"--abs-runway {'|'.join(known)} or add a [runways.{first}] table to the ABS calibration")
 
 
-def _firmware_controller(kind: str, cal: dict):
-    import os
+def abs_calibration(cfg: RunConfig, inproc: InProcess | None = None) -> dict:
+    if inproc is not None and inproc.abs_calibration is not None:
+        return inproc.abs_calibration
+    cal = load_calibration(cfg.abs_calibration, "abs")
+    cal["variant"] = cfg.abs_variant
+    cal["runway"] = abs_runway(cfg, cal)
+    return cal
 
+
+def ema_calibration(cfg: RunConfig, inproc: InProcess | None = None) -> dict:
+    if inproc is not None and inproc.ema_calibration is not None:
+        return inproc.ema_calibration
+    cal = load_calibration(cfg.ema_calibration, "ema")
+    cal["variant"] = cfg.ema_variant
+    return cal
+
+
+def _firmware_controller(kind: str, cal: dict):
     if os.environ.get("ABS_HIL_STUB_LAWS"):
         # stub laws (tools/nodes/stub_laws.py), so that the runtime tests exercise the bus and the nodes
         # independently of the firmware
@@ -79,42 +104,54 @@ def node_options(cfg: RunConfig) -> dict:
             "seed": cfg.seed}
 
 
-def make_controller_node(role: str, cfg: RunConfig, db: BusDatabase) -> ControllerNode:
-    lockstep = not cfg.realtime
+def controller_node(db: BusDatabase, role: str, dbc_node: str, controller, cfg: RunConfig,
+                    tx_names: list[str] | None = None, source: str = "calibration") -> ControllerNode:
+    """A controller node with its task period derived once (calibration period_us, else the DBC) and checked
+    against the DBC cycle times of what it sends."""
+    tx = [db[n] for n in tx_names] if tx_names else db.sent_by(dbc_node)
+    schedule = task_schedule(role, tx, getattr(controller, "period_us", None), source)
+    return ControllerNode(db, role, dbc_node, controller, schedule.period_ticks, tx_names=tx_names,
+                          lockstep=not cfg.realtime, **node_options(cfg))
+
+
+def make_controller_node(role: str, cfg: RunConfig, db: BusDatabase, inproc: InProcess | None = None):
     if role == "intruder":
         from tools.nodes.intruder import IntruderNode
 
-        return IntruderNode(db, cfg.faults, cfg.seed, lockstep=lockstep)
-    opts = node_options(cfg)
+        return IntruderNode(db, cfg.faults, cfg.seed, lockstep=not cfg.realtime)
     if role == "abs":
-        cal = load_calibration(cfg.abs_calibration, "abs")
-        cal["variant"] = cfg.abs_variant
-        cal["runway"] = abs_runway(cfg, cal)
-        ctl = _firmware_controller("abs", cal)
-        return ControllerNode(db, "abs", "ABS", ctl, ABS_PERIOD_TICKS, lockstep=lockstep, **opts)
+        cal = abs_calibration(cfg, inproc)
+        return controller_node(db, "abs", "ABS", _firmware_controller("abs", cal), cfg,
+                               source=f"ABS calibration {cfg.abs_calibration or 'calibration/abs.toml'}")
     if role == "ema":
-        cal = load_calibration(cfg.ema_calibration, "ema")
-        cal["variant"] = cfg.ema_variant
-        ctl = _firmware_controller("ema", cal)
-        return ControllerNode(db, "ema", "EMA", ctl, EMA_PERIOD_TICKS, lockstep=lockstep, **opts)
+        cal = ema_calibration(cfg, inproc)
+        return controller_node(db, "ema", "EMA", _firmware_controller("ema", cal), cfg,
+                               source=f"EMA calibration {cfg.ema_calibration or 'calibration/ema.toml'}")
     if role == "siggen":
         from tools.nodes.siggen import SignalGenerator
 
-        scale = db["PRESSURE_CMD"].scales["PressureCmd"]
-        gen = SignalGenerator(cfg.signal, cfg.freq, cfg.low, cfg.high, ABS_PERIOD_TICKS, scale)
-        return ControllerNode(db, "siggen", "ABS", gen, ABS_PERIOD_TICKS, tx_names=["PRESSURE_CMD"], lockstep=lockstep,
-                              **opts)
+        codec = db["PRESSURE_CMD"]
+        gen = SignalGenerator(cfg.signal, cfg.freq, cfg.low, cfg.high, codec.period_ticks,
+                              codec.scales["PressureCmd"])
+        return controller_node(db, "siggen", "ABS", gen, cfg, tx_names=["PRESSURE_CMD"], source="DBC")
+    if role == "actuator":
+        from tools.nodes.ideal_actuator import IdealActuator
+
+        return controller_node(db, "actuator", "EMA", IdealActuator(), cfg, tx_names=["EMA_STATUS"], source="DBC")
     raise UserError(f"unknown node '{role}': use one of {', '.join(ROLES)}")
 
 
-def expected_replies(cfg: RunConfig, db: BusDatabase) -> tuple[list[str], dict[str, str]]:
+def expected_replies(cfg: RunConfig, db: BusDatabase, roles: tuple[str, ...]) -> tuple[list[str], dict[str, str]]:
     """The frames the plant waits for each tick, and which node sends each."""
     senders: dict[str, str] = {}
-    if cfg.mode == "ema-bench":
+    if "siggen" in roles:
         senders["PRESSURE_CMD"] = "siggen"
-    else:
+    if "abs" in roles:
         senders.update({c.name: "abs" for c in db.sent_by("ABS")})
-    senders.update({c.name: "ema" for c in db.sent_by("EMA")})
+    if "ema" in roles:
+        senders.update({c.name: "ema" for c in db.sent_by("EMA")})
+    if "actuator" in roles:
+        senders["EMA_STATUS"] = "actuator"
     # Frames a fault may drop, hold back or corrupt are not waited for (their node's other frames are).
     from tools.faults import FRAME_TYPES
 
@@ -127,22 +164,58 @@ def expected_replies(cfg: RunConfig, db: BusDatabase) -> tuple[list[str], dict[s
     return expected, senders
 
 
-def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str]) -> PlantNode:
+def run_limits(cfg: RunConfig, inproc: InProcess | None = None) -> dict:
+    """What the metrics compare against: the ABS calibration's lambda*, lambda_max and cut-out speed."""
+    if cfg.mode != "run" or "abs" not in cfg.controller_roles:
+        return {"lambda_star": None, "lambda_max": None, "v_cutout": None}
+    try:
+        cal = abs_calibration(cfg, inproc)
+    except UserError:
+        return {"lambda_star": None, "lambda_max": None, "v_cutout": None}
+    table = cal.get("runways", {}).get(cal.get("runway"), {})
+    return {"lambda_star": table.get("lambda_ref"), "lambda_max": table.get("lambda_max"),
+            "v_cutout": cal.get("logic", {}).get("v_cutout_mps")}
+
+
+def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str],
+                    inproc: InProcess | None = None) -> PlantNode:
     from plant_sim import Plant, load_config
     from plant_sim.pilot import Profile, constant
-
+    from tools.canbus import open_log
     from tools.faults import runway_with_jumps
+    from tools.nodes.recorder import RunRecorder
+    from tools.runmetrics import EMA_SETTLE_S, BenchMetrics, BrakingMetrics
 
-    plant_cfg = load_config(path=cfg.plant_config, runway=runway_with_jumps(cfg.runway, cfg.faults))
+    plant_cfg = load_config(path=cfg.plant_config, runway=runway_with_jumps(cfg.runway, cfg.faults),
+                            overrides=inproc.plant_overrides if inproc is not None else None)
     v0 = cfg.speed if cfg.mode == "run" else 0.0
     plant = Plant(plant_cfg, v0=v0, seed=cfg.seed)
-    out = Path(cfg.out)
-    log = LogSink(out / cfg.log_name)
-    expected, senders = expected_replies(cfg, db)
+    if inproc is not None and inproc.pilot is not None:
+        pilot = inproc.pilot
+    elif cfg.pilot_profile:
+        pilot = Profile([p[0] for p in cfg.pilot_profile], [p[1] for p in cfg.pilot_profile], "pilot profile")
+    else:
+        pilot = constant(cfg.pilot_demand_kg)
+    roles = cfg.controller_roles
+    expected, senders = expected_replies(cfg, db, roles)
     ema_only = cfg.mode == "ema-bench"
-    pilot = (Profile([p[0] for p in cfg.pilot_profile], [p[1] for p in cfg.pilot_profile], "pilot profile")
-             if cfg.pilot_profile else constant(cfg.pilot_demand_kg))
-    return PlantNode(db, plant, pilot, expected, senders, log, out / "plant.csv",
-                     log_channels, ema_only=ema_only, stop_at_standstill=not ema_only,
-                     duration=cfg.duration, max_duration=cfg.max_duration, faults=cfg.faults, seed=cfg.seed,
-                     secoc_keys=secoc_keys(cfg), linger_s=0.5 if cfg.fault_nodes else 0.2 if cfg.faults else 0.0)
+    if ema_only:
+        settle = inproc.bench_settle_s if inproc is not None else None
+        if settle is None:           # the start transient; a short bench keeps its last 70 %
+            settle = min(EMA_SETTLE_S, 0.3 * cfg.duration) if cfg.duration else EMA_SETTLE_S
+        metrics = BenchMetrics(settle)
+    else:
+        limits = run_limits(cfg, inproc)
+        metrics = BrakingMetrics(plant_cfg.runway, limits["lambda_star"], limits["lambda_max"], limits["v_cutout"])
+    files = inproc is None or inproc.write_files
+    out = Path(cfg.out)
+    keys = secoc_keys(cfg)
+    recorder = RunRecorder(db, open_log(out / cfg.log_name) if files else None,
+                           out / "signals.csv" if files else None, out / "plant.csv" if files else None,
+                           log_channels, metrics=metrics, trace=inproc.trace if inproc is not None else None,
+                           busload=files)
+    return PlantNode(db, plant, pilot, expected, senders, recorder, ema_only=ema_only,
+                     stop_at_standstill=not ema_only, duration=cfg.duration, max_duration=cfg.max_duration,
+                     faults=cfg.faults, seed=cfg.seed, secoc_keys=keys,
+                     linger_s=0.5 if cfg.fault_nodes else 0.2 if cfg.faults else 0.0,
+                     actuator="ideal" if "actuator" in roles else "ema")

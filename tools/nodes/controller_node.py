@@ -19,22 +19,44 @@ def record_tick(node, frame: Frame, bus: str) -> tuple[int | None, bool]:
     """Note a tick frame of `bus` in node.last_tick_on_bus (and its stop request in node.stop_requested).
     Returns (k, stop): k is the tick to run now, once tick k has arrived on every bus of node.buses and has
     not run yet (a repeated tick frame does not run it again); otherwise None."""
-    tick = int.from_bytes(frame.data[0:4], "little")
-    stop = bool(frame.data[4] & 1)
-    node.last_tick_on_bus[bus] = tick
+    data = frame.data
+    tick = int.from_bytes(data[0:4], "little")
+    stop = bool(data[4] & 1)
+    seen = node.last_tick_on_bus
+    seen[bus] = tick
     if stop:
         node.stop_requested = True
-    if tick == node.last_fired or any(node.last_tick_on_bus.get(b) != tick for b in node.buses):
+    if tick == node.last_fired:
         return None, stop
+    for b in node.buses:
+        if seen.get(b) != tick:
+            return None, stop
     return tick, stop
 
 
-class ControllerNode:
+class BusNode:
+    """What the tick engine needs of a node: `buses`, `handle(frame) -> frames to send`, and batches of them."""
+
+    def handle_many(self, frames: list[Frame]) -> list[Outgoing]:
+        """A batch of received frames in arrival order; everything to send because of them, in order."""
+        out: list[Outgoing] = []
+        handle = self.handle
+        for frame in frames:
+            reply = handle(frame)
+            if reply:
+                out.extend(reply)
+        return out
+
+
+class ControllerNode(BusNode):
     """Runs `controller.step` every `period_ticks` base ticks on the frames it has received, and sends
-    each of its messages when the DBC's GenMsgCycleTime makes it due.
+    each of its messages when the DBC's GenMsgCycleTime makes it due (tools/nodes/schedule.py).
 
     Lockstep: a tick frame k on every bus the node listens to triggers tick k. Real time: the loop
     calls `on_tick` from the node's own timer and tick frames only carry the stop request.
+
+    The step gets the same input mapping every time: each received message's values dict (updated in place
+    by the receive checks, as an ECU's receive buffers) and a "valid" dict of flags refreshed before the step.
     """
 
     def __init__(self, db: BusDatabase, name: str, dbc_node: str, controller, period_ticks: int,
@@ -60,16 +82,27 @@ class ControllerNode:
         self.tx = tx
         self.counters = {c.name: 0 for c in tx}
         self.outputs: dict[str, dict] = {c.name: {} for c in tx}
+        protected = set(self.secoc_tx.pdus) if self.secoc_tx is not None else set()
+        # (codec, period, protect) per sent message: the per-tick loop reads only this
+        self._tx_plan = [(c, c.period_ticks, c.name in protected) for c in tx]
         self.rx_names = [e.codec.name for e in self.validator.rx.values()
                          if e.codec.name not in TICK_MESSAGES.values() and e.codec.name not in carriers]
+        self._rx_entries = [(n, self.validator.by_name[n]) for n in self.rx_names]
+        self._valid = dict.fromkeys(self.rx_names, False)
+        self._inputs = {n: e.values for n, e in self._rx_entries}
+        self._inputs["valid"] = self._valid
         from tools.faults import FaultInjector, node_faults
 
         self.injector = FaultInjector(faults or [], name, {c.frame_id: c.name for c in tx}, seed)
+        self._injecting = bool(self.injector)
         self.node_faults = node_faults(faults or [], name)
         self.first_tick_seen: int | None = None
         self.buses = sorted({c.bus for c in tx} | {self.validator.rx[i].codec.bus for i in self.validator.rx})
         self.tick_ids = {db[TICK_MESSAGES[b]].frame_id: b for b in self.buses}
         self.tick_len = {fid: db.by_id[fid].length for fid in self.tick_ids}
+        # what this node's acceptance filter passes: its receive messages and tick frames (anything else the DBC
+        # knows is another node's business; unknown ids, extended and error frames always pass, to be counted)
+        self.rx_ids = frozenset(self.validator.rx) | frozenset(self.tick_ids)
         self.state = controller.init()
         self.last_tick_on_bus: dict[str, int] = {}
         self.last_fired: int | None = None
@@ -91,16 +124,17 @@ class ControllerNode:
         self.frames_rx += 1
         bus = self.tick_ids.get(frame.arbitration_id)
         if bus is None or bus != frame.bus:
-            ahead = self.last_tick_on_bus.get(frame.bus)
-            if (self.lockstep and ahead is not None and ahead != self.last_fired
-                    and len(self._deferred) < MAX_DEFERRED):
-                # This bus has delivered tick k but another has not yet: what follows the tick frame on
-                # this bus belongs to tick k's answers, not to its inputs. Keep it until tick k has run.
-                self._deferred.append(frame)
-                return []
+            if self.lockstep and self.last_tick_on_bus:
+                ahead = self.last_tick_on_bus.get(frame.bus)
+                if ahead is not None and ahead != self.last_fired and len(self._deferred) < MAX_DEFERRED:
+                    # This bus has delivered tick k but another has not yet: what follows the tick frame on
+                    # this bus belongs to tick k's answers, not to its inputs. Keep it until tick k has run.
+                    self._deferred.append(frame)
+                    return []
             self.validator.accept(frame, self.current_tick)
             return []
-        if frame.dlc != self.tick_len[frame.arbitration_id] or frame.is_remote or frame.is_error:
+        if frame.dlc != self.tick_len[frame.arbitration_id] or frame.is_remote or frame.is_error \
+                or len(frame.data) != frame.dlc:
             self.bad_tick_frames += 1
             return []
         tick, stop = record_tick(self, frame, bus)
@@ -129,21 +163,25 @@ class ControllerNode:
                     raise PlannedFault(f["type"], tick, index)
         self.current_tick = tick
         if tick % self.period_ticks == 0:
-            inputs = {name: self.validator.values(name) for name in self.rx_names}
-            inputs["valid"] = {name: self.validator.valid(name, tick) for name in self.rx_names}
-            self.state, outputs = self.controller.step(self.state, inputs)
+            entry_valid = self.validator.entry_valid
+            valid = self._valid
+            for name, entry in self._rx_entries:
+                valid[name] = entry_valid(entry, tick)
+            self.state, outputs = self.controller.step(self.state, self._inputs)
             self.outputs.update(outputs)
             self.ticks_run += 1
         out = []
-        for codec in self.tx:
-            if codec.due(tick):
-                counter = self.counters[codec.name]
-                data = codec.encode(self.outputs[codec.name], counter)
-                if self.secoc_tx is not None and codec.name in self.secoc_tx.pdus:
-                    data = self.secoc_tx.protect(codec.name, data, self.freshness_tick(tick))
+        counters = self.counters
+        for codec, period, protect in self._tx_plan:
+            if period and tick % period == 0:
+                name = codec.name
+                counter = counters[name]
+                data = codec.encode(self.outputs[name], counter)
+                if protect:
+                    data = self.secoc_tx.protect(name, data, self.freshness_tick(tick))
                 out.append((codec.bus, codec.frame_id, data))
-                self.counters[codec.name] = (counter + 1) & 0xF
-        if self.injector:
+                counters[name] = (counter + 1) & 0xF
+        if self._injecting:
             out = self.injector.apply(tick, out)
             if self.stop_requested:
                 out.extend(self.injector.flush())
@@ -166,5 +204,5 @@ class ControllerNode:
             "rejected_by_reason": {**self.validator.rejected_by_reason(), "bad_tick": self.bad_tick_frames},
             "ticks_run": self.ticks_run,
             "e2e": self.validator.e2e_report(),
-            "faults": self.injector.stats() if self.injector else {},
+            "faults": self.injector.stats() if self._injecting else {},
         }

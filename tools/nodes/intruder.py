@@ -21,12 +21,12 @@ from collections import deque
 
 from tools.faults import INTRUDER_TYPES, active, rng_for
 from tools.frames import BUSES, TICK_MESSAGES, BusDatabase, Frame, crc8_profile2
-from tools.nodes.controller_node import record_tick
+from tools.nodes.controller_node import BusNode, record_tick
 
 HISTORY_TICKS = 600
 
 
-class IntruderNode:
+class IntruderNode(BusNode):
     def __init__(self, db: BusDatabase, faults: list[dict], seed: int = 0, lockstep: bool = True) -> None:
         self.db = db
         self.name = "intruder"

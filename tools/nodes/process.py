@@ -14,9 +14,9 @@ import time
 import traceback
 from pathlib import Path
 
-from tools.canbus import BusFailure, open_port
+from tools.canbus import BusFailure, open_link
 from tools.frames import BusDatabase
-from tools.nodes import build, loops
+from tools.nodes import build, engine
 from tools.scenario import RunConfig
 
 
@@ -25,7 +25,7 @@ def stats_path(out: Path, role: str) -> Path:
 
 
 def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
-    db = BusDatabase()
+    db = BusDatabase.shared()
     stop = {"flag": False}
 
     def _on_signal(_signum, _frame):
@@ -35,27 +35,28 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
     signal.signal(signal.SIGINT, _on_signal)
     out = Path(cfg.out)
     node = None
-    ports = None
+    link = None
     stats: dict = {"name": role, "pid": os.getpid()}
     previous = _previous_incarnation(out, role)
     started = time.monotonic()
     try:
         if role == "plant":
             buses = db.buses_of("PLANT") + [b for b in db.buses_of("MOTOR_DRIVE") if b not in db.buses_of("PLANT")]
-            ports = loops.Ports({b: open_port(cfg.bus_spec(b), b) for b in buses})
-            channels = {b: p.log_channel for b, p in ports.ports.items()}
-            node = build.make_plant_node(cfg, db, channels)
+            link = open_link({b: cfg.bus_spec(b) for b in buses})
+            node = build.make_plant_node(cfg, db, link.log_channels)
             announce()
+            loop_started = time.monotonic()
             if cfg.realtime:
-                jitter = loops.run_plant_realtime(node, ports, lambda: stop["flag"])
+                jitter = engine.run_plant_realtime(node, link, lambda: stop["flag"])
                 stats["jitter"] = jitter.summary()
             else:
-                loops.run_plant_lockstep(node, ports, cfg.tick_timeout_s, lambda: stop["flag"])
+                engine.run_plant_lockstep(node, link, cfg.tick_timeout_s, lambda: stop["flag"])
+            stats["loop_wall_s"] = round(time.monotonic() - loop_started, 4)
         else:
             node = build.make_controller_node(role, cfg, db)
-            ports = loops.Ports({b: open_port(cfg.bus_spec(b), b) for b in node.buses})
+            link = open_link({b: cfg.bus_spec(b) for b in node.buses})
             announce()
-            loops.run_controller(node, ports, cfg.realtime, lambda: stop["flag"])
+            engine.run_controller(node, link, cfg.realtime, lambda: stop["flag"])
         stats["interrupted"] = stop["flag"]
     except Exception as exc:
         from tools.nodes.controller_node import PlannedFault
@@ -74,8 +75,8 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
         stats["wall_time_s"] = round(time.monotonic() - started, 3)
         stats["cpu_time_s"] = round(time.process_time(), 3)
         stats["peak_rss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        if ports is not None:
-            ports.close()
+        if link is not None:
+            link.close()
         if out.is_dir():
             stats_path(out, role).write_text(json.dumps(stats, indent=2))
     return stats

@@ -1,0 +1,148 @@
+"""A run's metrics, accumulated tick by tick while it runs (no second pass over plant.csv, signals.csv or
+bus.log afterwards). The plant node feeds one sample per tick: the truth row of plant.csv and the commands
+as the bench's checking receiver accepted them at that tick (the signals.csv row of the same tick).
+
+Definitions are those of docs/campaigns.md (the campaign metric table, tools/campaign/metrics.py):
+"braking" samples have weight on wheels and v > 10 m/s; slip is the larger of the two back wheels'.
+Scalar metrics are updated in place; the tracking metrics (RMS/max error, phase lag, chattering) need the
+whole window, so the three series they use are kept as compact float arrays and evaluated once at the end.
+"""
+from __future__ import annotations
+
+import math
+from array import array
+
+V_MIN_MPS = 10.0            # "braking" and "max slip above 10 m/s": above this speed
+V_SLIP_MPS = 0.5            # all-speeds slip maximum: above this speed (slip of a stopped wheel is 0/0)
+EMA_SETTLE_S = 1.0          # EMA bench: the first second (start transient) is left out of the tracking metrics
+
+# plant_sim.CSV_COLUMNS indices
+_T, _VX, _SLIP, _MU, _P, _X, _SLIP2, _MU2, _I, _WOW = 0, 1, 3, 4, 6, 7, 9, 10, 13, 17
+
+
+class BrakingMetrics:
+    """Slip, adhesion and pressure-tracking metrics of a braking run."""
+
+    def __init__(self, runway, lambda_star: float | None, lambda_max: float | None, v_cutout: float | None) -> None:
+        self.runway = runway                       # plant_sim Runway (mu* of the segment under the aircraft)
+        self.lambda_star, self.lambda_max, self.v_cutout = lambda_star, lambda_max, v_cutout
+        self.max_slip_all = 0.0
+        self.max_slip_10 = math.nan
+        self.max_slip_active = math.nan
+        self.time_above_10 = 0.0
+        self.time_above_active = 0.0
+        self.n_braking = 0
+        self.slip_err2 = 0.0
+        self.mu_norm_sum = 0.0
+        self._t_prev: float | None = None
+        self._seg_x = [s.x_start for s in runway.segments]
+        self._seg_mu = [s.mu_star for s in runway.segments]
+        self.ref, self.act, self.cmd = array("d"), array("d"), array("d")
+        self.first_braking: int | None = None
+        self.last_braking: int | None = None
+
+    def _mu_star_at(self, x: float) -> float:
+        mu = self._seg_mu[0]
+        for xs, m in zip(self._seg_x, self._seg_mu):
+            if x >= xs:
+                mu = m
+        return mu
+
+    def add(self, row, p_cmd: float, i_cmd: float) -> None:
+        t, v = row[_T], row[_VX]
+        slip = row[_SLIP] if row[_SLIP] >= row[_SLIP2] else row[_SLIP2]
+        dt = 0.0 if self._t_prev is None else t - self._t_prev
+        self._t_prev = t
+        lam_max = self.lambda_max
+        if v > V_SLIP_MPS and slip > self.max_slip_all:
+            self.max_slip_all = slip
+        v_cut = self.v_cutout
+        if v_cut is not None and v > v_cut:
+            if not slip <= self.max_slip_active:          # also replaces the initial nan
+                self.max_slip_active = slip
+            if lam_max is not None and slip >= lam_max:
+                self.time_above_active += dt
+        if v > V_MIN_MPS:
+            if not slip <= self.max_slip_10:
+                self.max_slip_10 = slip
+            if lam_max is not None and slip >= lam_max:
+                self.time_above_10 += dt
+            if row[_WOW]:
+                k = len(self.ref)
+                if self.first_braking is None:
+                    self.first_braking = k
+                self.last_braking = k
+                self.n_braking += 1
+                if self.lambda_star is not None:
+                    self.slip_err2 += (slip - self.lambda_star) ** 2
+                mus = self._mu_star_at(row[_X])
+                if mus > 0:
+                    self.mu_norm_sum += 0.5 * (row[_MU] + row[_MU2]) / mus
+        self.ref.append(p_cmd)
+        self.act.append(row[_P])
+        self.cmd.append(i_cmd)
+
+    def result(self, dt: float) -> dict:
+        out = {"max_slip_all_speeds": self.max_slip_all, "max_slip_above_10ms": self.max_slip_10,
+               "max_slip_active": self.max_slip_active if self.v_cutout is not None else None,
+               "time_above_lambda_max_s": self.time_above_10 if self.lambda_max is not None else None,
+               "time_above_lambda_max_active_s": (self.time_above_active if self.lambda_max is not None
+                                                  and self.v_cutout is not None else None),
+               "slip_rms_error": (math.sqrt(self.slip_err2 / self.n_braking)
+                                  if self.n_braking and self.lambda_star is not None else None),
+               "mu_utilisation": self.mu_norm_sum / self.n_braking if self.n_braking else None}
+        if self.first_braking is not None:
+            window = slice(self.first_braking, self.last_braking + 1)
+            out.update(_tracking(self.ref[window], self.act[window], self.cmd[window], dt, prefix="pressure_"))
+        return _finite(out)
+
+
+class BenchMetrics:
+    """Pressure tracking of the EMA bench after the settle time (paper §4.1)."""
+
+    def __init__(self, settle_s: float = EMA_SETTLE_S) -> None:
+        self.settle_s = settle_s
+        self.ref, self.act, self.cmd, self.current = array("d"), array("d"), array("d"), array("d")
+        self.t_first: float | None = None
+        self.t_last: float | None = None
+
+    def add(self, row, p_cmd: float, i_cmd: float) -> None:
+        t = row[_T]
+        if t < self.settle_s - 1e-9:
+            return
+        if self.t_first is None:
+            self.t_first = t
+        self.t_last = t
+        self.ref.append(p_cmd)
+        self.act.append(row[_P])
+        self.cmd.append(i_cmd)
+        self.current.append(row[_I])
+
+    def result(self, dt: float) -> dict:
+        if len(self.ref) < 3:
+            return {"ema_bench": f"too short for metrics: run longer than the settle time ({self.settle_s:g} s)"}
+        out = _tracking(self.ref, self.act, self.cmd, dt)
+        out["metrics_window_s"] = [self.settle_s, round(self.t_last, 3)]
+        return out
+
+
+def _tracking(ref, act, cmd, dt: float, prefix: str = "") -> dict:
+    """tools.metrics.tracking_metrics over the samples where the command was known (accepted on the bus)."""
+    from tools import metrics as tm
+
+    keep = [k for k in range(len(ref)) if math.isfinite(ref[k]) and math.isfinite(cmd[k])]
+    if len(keep) < 4:
+        return {}
+    r, a, c = [ref[k] for k in keep], [act[k] for k in keep], [cmd[k] for k in keep]
+    m = tm.tracking_metrics(None, r, a, c, dt)
+    if prefix:
+        return {"pressure_rms_error_kg": m["rms_error_kg"], "pressure_max_error_kg": m["max_error_kg"],
+                "phase_lag_ms": m["phase_lag_ms"], "chattering_p_kg": m["chattering_p_kg"],
+                "chattering_i_a": m["chattering_i_a"]}
+    return {"rms_error_kg": round(m["rms_error_kg"], 4), "max_error_kg": round(m["max_error_kg"], 4),
+            "phase_lag_ms": round(m["phase_lag_ms"], 3), "chattering": round(m["chattering_p_kg"], 5),
+            "chattering_current_a": round(m["chattering_i_a"], 5)}
+
+
+def _finite(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
