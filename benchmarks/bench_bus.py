@@ -1,17 +1,24 @@
-"""Bus and closed-loop speed, in one run on one machine (not a test: it prints numbers).
+"""The runtime's speed, in one run on one machine (not a test: it prints numbers).
 
-    python benchmarks/bench_bus.py [--duration 10]
+    python benchmarks/bench_bus.py [--quick] [--skip-realtime] [--skip-paper]
 
-1. the default bus's raw ping-pong rate (two processes, one frame each way);
-2. lockstep ticks/s of the full closed loop as separate processes on the default bus;
-3. the same in one process (--mil, python-can's virtual bus);
-4. each node's peak RSS and CPU time.
+1. the default bus's raw ping-pong: two processes, one frame each way, through the records path the nodes use
+   (tools.canbus.LocalLink), and through python-can's Message API;
+2. lockstep ticks/s inside the loop, separate processes on the default bus and MIL, and the multi-process rate
+   as a fraction of the ping-pong rate of step 1;
+3. end-to-end wall time of `abs-hil run --runway dry --out D` (the 29.8 s stop), both ways;
+4. `abs-hil run --runway dry --duration 60 --realtime`: tick jitter p50/p99/max, missed deadlines, stop distance
+   against the lockstep run's;
+5. `abs-hil paper --out D` wall time (2 workers);
+6. per node: CPU time per tick and peak RSS.
 At the 1 kHz base tick, ticks/s / 1000 is the real-time factor.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -21,73 +28,114 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tools.canbus import BusSpec, LOCAL_INTERFACE, open_port  # noqa: E402
-from tools.launcher import BusServer  # noqa: E402
-
 ECHO = """
 import sys
-from tools.canbus import BusSpec, open_port
-port = open_port(BusSpec("abs_hil_local", "brake", None, {"socket": sys.argv[1]}), "brake")
+from tools.canbus import BusSpec, LOCAL_INTERFACE, open_link
+link = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": sys.argv[1]})})
 print("ready", flush=True)
 while True:
-    frame = port.recv(5.0)
-    if frame is None or frame.arbitration_id == 0x7FF:
+    frames = link.recv(5.0)
+    if not frames or frames[0].arbitration_id == 0x7FF:
         break
-    port.send(frame.arbitration_id + 1, frame.data)
-port.close()
+    link.send([("brake", f.arbitration_id + 1, f.data) for f in frames])
+link.close()
 """
 
 
-def ping_pong(n: int = 20000) -> float:
+def ping_pong(n: int) -> tuple[float, float]:
+    """(round trips/s through the records path, through python-can Messages) on one default-bus server."""
+    from tools.canbus import LOCAL_INTERFACE, BusSpec, open_link, open_port
+    from tools.launcher import BusServer
+
     server = BusServer()
     try:
         echo = subprocess.Popen([sys.executable, "-c", ECHO, server.path], stdout=subprocess.PIPE, cwd=ROOT)
         echo.stdout.readline()
-        port = open_port(BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": server.path}), "brake")
+        spec = BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": server.path})
+        link = open_link({"brake": spec})
+        out = [("brake", 0x100, b"\x01\x02\x03\x04")]
+        for _ in range(200):                     # warm-up
+            link.send(out)
+            link.recv(2.0)
         start = time.perf_counter()
         for _ in range(n):
-            port.send(0x100, b"\x01\x02\x03\x04")
-            if port.recv(2.0) is None:
+            link.send(out)
+            if not link.recv(2.0):
                 raise RuntimeError("echo lost a frame")
-        elapsed = time.perf_counter() - start
-        port.send(0x7FF, b"")
+        records = n / (time.perf_counter() - start)
+        port = open_port(spec, "brake")          # python-can's API: can.Message in and out on this side
+        start = time.perf_counter()
+        for _ in range(n // 2):
+            port.send(0x100, b"\x01\x02\x03\x04")
+            got = None
+            while got is None or got.arbitration_id != 0x101:
+                got = port.recv(2.0)
+                if got is None:
+                    raise RuntimeError("echo lost a frame")
+        messages = (n // 2) / (time.perf_counter() - start)
+        link.send([("brake", 0x7FF, b"")])
         echo.wait(10)
+        link.close()
         port.close()
     finally:
         server.stop()
-    return n / elapsed
+    return records, messages
 
 
-def closed_loop(duration: float, mil: bool) -> dict:
+def abs_hil(*args: str) -> tuple[dict, float]:
     with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "tools", "run", "--runway", "dry", "--duration", str(duration), "--out", out]
-        if mil:
-            cmd.append("--mil")
-        subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-        summary = json.loads((Path(out) / "summary.json").read_text())
-    return summary
+        started = time.monotonic()
+        subprocess.run([sys.executable, "-m", "tools", *args, "--out", f"{out}/run"], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        wall = time.monotonic() - started
+        summary = json.loads((Path(out) / "run" / "summary.json").read_text())
+    return summary, wall
+
+
+def nodes_line(s: dict) -> str:
+    ticks = s["sim_time_s"] * 1000.0
+    return "; ".join(f"{n['name']} {1e6 * (n['cpu_time_s'] or 0) / ticks:.0f} us CPU/tick, "
+                     f"{(n['peak_rss_kb'] or 0) / 1024:.1f} MiB" for n in s["nodes"])
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds per closed-loop run")
+    parser.add_argument("--quick", action="store_true", help="10 s runs instead of the full stop; no paper")
+    parser.add_argument("--skip-realtime", action="store_true")
+    parser.add_argument("--skip-paper", action="store_true")
     args = parser.parse_args()
-    rate = ping_pong()
-    print(f"default bus raw ping-pong: {rate:,.0f} round trips/s ({1e6 / rate:.0f} us each)")
-    for mil in (False, True):
-        s = closed_loop(args.duration, mil)
-        ticks = s["sim_time_s"] * 1000.0
-        label = "MIL (one process, virtual bus)" if mil else "multi-process (default bus)"
-        print(f"{label}: {ticks / s['wall_time_s']:,.0f} lockstep ticks/s = {s['realtime_factor']:.2f}x real time "
-              f"({s['sim_time_s']} s simulated in {s['wall_time_s']} s), deadline misses {s['deadline_misses']}")
-        if mil:
-            node = s["nodes"][0]
-            print(f"    one process: pid {node['pid']}, peak RSS {node['peak_rss_kb'] / 1024:.1f} MiB, "
-                  f"CPU {node['cpu_time_s']} s")
-            continue
-        for node in s["nodes"]:
-            print(f"    {node['name']:<6} pid {node['pid']:>7}  peak RSS {node['peak_rss_kb'] / 1024:6.1f} MiB  "
-                  f"CPU {node['cpu_time_s']} s")
+    print(f"python {platform.python_version()} on {platform.machine()}, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.2f}")
+    records, messages = ping_pong(20000)
+    print(f"1. default bus ping-pong: {records:,.0f} round trips/s ({1e6 / records:.0f} us) on the records path; "
+          f"{messages:,.0f}/s ({1e6 / messages:.0f} us) through python-can Messages")
+    run = ["run", "--runway", "dry"] + (["--duration", "10"] if args.quick else [])
+    mp, mp_wall = abs_hil(*run)
+    mil, mil_wall = abs_hil(*run, "--mil")
+    mp_rate = 1000.0 * mp["loop_realtime_factor"]
+    print(f"2. lockstep inside the loop: separate processes {mp_rate:,.0f} ticks/s = {mp['loop_realtime_factor']:.2f}x "
+          f"real time = {mp_rate / records:.0%} of the ping-pong rate; MIL {1000 * mil['loop_realtime_factor']:,.0f} "
+          f"ticks/s = {mil['loop_realtime_factor']:.2f}x")
+    print(f"3. `abs-hil {' '.join(run)} --out D` ({mp['sim_time_s']} s simulated) end to end: separate processes "
+          f"{mp_wall:.2f} s (loop {mp['loop_wall_s']:.2f} s), --mil {mil_wall:.2f} s (loop {mil['loop_wall_s']:.2f} s)")
+    if not args.skip_realtime:
+        rt, _ = abs_hil("run", "--runway", "dry", "--duration", "10" if args.quick else "60", "--realtime")
+        j = rt["tick_jitter_ms"]
+        stop = rt.get("stop_distance_m")
+        ref = mp.get("stop_distance_m") if not args.quick else None
+        versus = f", stop {stop:.2f} m vs lockstep {ref:.2f} m ({stop / ref - 1:+.3%})" if stop and ref else ""
+        sched = ", ".join(f"{role} {setup.get('scheduler')}" for role, setup in rt.get("realtime_setup", {}).items())
+        print(f"4. real time {rt['sim_time_s']} s: tick jitter p50 {j['p50_ms']} ms, p99 {j['p99_ms']} ms, max "
+              f"{j['max_ms']} ms; missed deadlines {rt['deadline_misses']} ({rt['deadline_miss_fraction']:.3%} of the "
+              f"ticks){versus}; scheduling {sched}")
+    if not (args.skip_paper or args.quick):
+        with tempfile.TemporaryDirectory() as out:
+            started = time.monotonic()
+            subprocess.run([sys.executable, "-m", "tools", "paper", "--out", out, "--workers", "2", "--no-progress"],
+                           cwd=ROOT, stdout=subprocess.DEVNULL)
+            print(f"5. `abs-hil paper --out D` on 2 workers: {time.monotonic() - started:.1f} s")
+    print(f"6. per node, separate processes: {nodes_line(mp)}")
+    print(f"   MIL (one process for all): {nodes_line({**mil, 'nodes': mil['nodes'][:1]})}")
     return 0
 
 

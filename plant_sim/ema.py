@@ -75,6 +75,10 @@ class EMA:
         self.z = 0.0
         self.u_a = 0.0
         self._cache: dict[float, dict[tuple[int, bool], tuple[tuple[float, ...], tuple[float, ...]]]] = {}
+        # the two step lengths of the nominal step (a whole step, a substep): their matrices are computed now,
+        # so that no step of a real-time run pays for a matrix exponential
+        self._mats(cfg.dt)
+        self._mats(cfg.dt / max(1, int(math.ceil(cfg.dt / cfg.ema_substep - 1e-9))))
 
     # ---------------------------------------------------------------- matrices
     def system(self, mode: int, contact: bool) -> tuple[np.ndarray, np.ndarray]:

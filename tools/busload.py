@@ -190,16 +190,16 @@ def _bits_of_group(key: tuple, datas: list[bytes]) -> int:
 
 
 class LoadMeter:
-    """Measured load per bus of the frames of a run, as they are logged: a tick's frames are kept as they are
-    (one append) and evaluated in batches with `frames_bits`. Span per bus: first to last timestamp + 1 base
-    tick."""
+    """Measured load per bus of the frames of a run, as they are logged: each frame's payload is kept in the
+    group of its (bus, id, length, kind) and the groups are evaluated in batches with numpy (`_bits_of_group`).
+    Span per bus: first to last timestamp + 1 base tick."""
 
-    BATCH_TICKS = 4000
+    BATCH_FRAMES = 50_000
 
     def __init__(self) -> None:
         self.per: dict[str, dict] = {}
-        self._ticks: list[tuple] = []               # (t_own, own [(bus, id, data)], t_frames, frames [Frame])
         self._groups: dict[tuple, list[bytes]] = {}
+        self._pending = 0
 
     def _span(self, bus: str, t: float) -> None:
         e = self.per.get(bus)
@@ -209,48 +209,51 @@ class LoadMeter:
             e["t1"] = t
 
     def add_frame(self, bus: str, fid: int, data: bytes, extended: bool, remote: bool, t: float) -> None:
-        self._add((bus, fid, len(data), extended, remote), data, t)
-
-    def _add(self, key: tuple, data: bytes, t: float) -> None:
+        key = (bus, fid, len(data), bool(extended), bool(remote))
         group = self._groups.get(key)
         if group is None:
             self._groups[key] = [data]
         else:
             group.append(data)
-        self._span(key[0], t)
+        self._span(bus, t)
+        self._count(1)
 
     def add_tick(self, t_own: float, own, t_frames: float, frames) -> None:
-        self._ticks.append((t_own, own, t_frames, frames))
-        if len(self._ticks) >= self.BATCH_TICKS:
+        """A lockstep tick: the logging node's frames (bus, id, data) at t_own and received Frames at t_frames."""
+        groups = self._groups
+        buses = set()
+        for bus, fid, data in own:
+            key = (bus, fid, len(data), False, False)
+            group = groups.get(key)
+            if group is None:
+                groups[key] = [data]
+            else:
+                group.append(data)
+            buses.add(bus)
+        for bus in buses:
+            self._span(bus, t_own)
+        for f in frames:
+            key = (f.bus, f.arbitration_id, len(f.data), bool(f.is_extended), bool(f.is_remote))
+            group = groups.get(key)
+            if group is None:
+                groups[key] = [f.data]
+            else:
+                group.append(f.data)
+            self._span(f.bus, t_frames)
+        self._count(len(own) + len(frames))
+
+    def _count(self, n: int) -> None:
+        self._pending += n
+        if self._pending >= self.BATCH_FRAMES:
             self._flush()
 
-    def add_own(self, own, t: float) -> None:
-        self.add_tick(t, own, t, ())
-
-    def add(self, frames, t: float) -> None:
-        self.add_tick(t, (), t, frames)
-
     def _flush(self) -> None:
-        groups = self._groups
-        for t_own, own, t_frames, frames in self._ticks:
-            for bus, fid, data in own:
-                key = (bus, fid, len(data), False, False)
-                group = groups.get(key)
-                if group is None:
-                    groups[key] = [data]
-                else:
-                    group.append(data)
-            if own:
-                for bus in {b for b, _f, _d in own}:
-                    self._span(bus, t_own)
-            for f in frames:
-                self._add((f.bus, f.arbitration_id, len(f.data), f.is_extended, f.is_remote), f.data, t_frames)
-        self._ticks.clear()
-        for (bus, fid, dlc, ext, rtr), datas in groups.items():
+        for (bus, fid, dlc, ext, rtr), datas in self._groups.items():
             e = self.per[bus]
             e["bits"] += _bits_of_group((fid, dlc, ext, rtr), datas)
             e["frames"] += len(datas)
-        groups.clear()
+        self._groups.clear()
+        self._pending = 0
 
     def result(self, bitrate: int = 1_000_000) -> dict[str, dict]:
         self._flush()

@@ -42,9 +42,10 @@ class _Client:
         self.hello_done = False
 
 
-def serve(path: str, ready_fd: int | None = None, on_ready=None, parent_fd: int | None = None) -> None:
+def serve(path: str, ready_fd: int | None = None, on_ready=None, parent_fd: int | None = None,
+          ready_note: bytes = b"") -> None:
     """Serve until SIGTERM/SIGINT (or, with `parent_fd`, until that pipe's other end closes: the launcher
-    died). Writes b'ready\\n' to ready_fd (and calls on_ready) once listening."""
+    died). Writes b'ready <note>\\n' to ready_fd (and calls on_ready) once listening."""
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(path)
     listener.listen(64)
@@ -58,7 +59,7 @@ def serve(path: str, ready_fd: int | None = None, on_ready=None, parent_fd: int 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     if ready_fd is not None:
-        os.write(ready_fd, b"ready\n")
+        os.write(ready_fd, b"ready " + ready_note + b"\n")
         os.close(ready_fd)
     if on_ready is not None:
         on_ready()
@@ -211,11 +212,18 @@ def _flush(client: _Client, poller: select.poll) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv:
-        print("usage: python -m tools.busserver SOCKET_PATH [READY_FD [PARENT_FD]]", file=sys.stderr)
+        print("usage: python -m tools.busserver SOCKET_PATH [READY_FD [PARENT_FD|-]] [--realtime]", file=sys.stderr)
         return 2
     ready_fd = int(argv[1]) if len(argv) > 1 else None
-    parent_fd = int(argv[2]) if len(argv) > 2 else None
-    serve(argv[0], ready_fd, parent_fd=parent_fd)
+    parent_fd = int(argv[2]) if len(argv) > 2 and argv[2] != "-" else None
+    note = b""
+    if "--realtime" in argv:
+        import json
+
+        from tools.nodes import rt
+
+        note = json.dumps(rt.configure("server")).encode()
+    serve(argv[0], ready_fd, parent_fd=parent_fd, ready_note=note)
     return 0
 
 

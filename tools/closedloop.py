@@ -82,8 +82,8 @@ def _run(cfg, inproc, probe):
 
 
 def _signal(plant, message: str, signal: str) -> float:
-    entry = plant.validator.by_name[message]
-    return entry.values[signal] * entry.codec.scales[signal]
+    """A signal as the plant's bus monitor last accepted it (0 before the first frame), physical units."""
+    return plant.validator.current(message)[signal] * plant.validator.by_name[message].codec.scales[signal]
 
 
 def simulate(runway: str = "dry", v0: float = 72.0, abs_variant: str = "blf", ema_variant: str = "pftsmc-fuzzy",
@@ -117,7 +117,7 @@ def simulate(runway: str = "dry", v0: float = 72.0, abs_variant: str = "blf", em
             tr[c].append(row[i])
         tr["p_cmd"].append(_signal(plant, "PRESSURE_CMD", "PressureCmd"))
         tr["pilot"].append(_signal(plant, "PILOT_BRAKE", "PilotDemand"))
-        tr["mode"].append(plant.validator.by_name["ABS_STATUS"].values["Mode"])
+        tr["mode"].append(plant.validator.current("ABS_STATUS")["Mode"])
         tr["slip_meas"].append(_signal(plant, "ABS_STATUS", "Slip"))
         tr["slip_ref"].append(_signal(plant, "ABS_STATUS", "SlipRef"))
         tr["i_cmd"].append(_signal(plant, "MOTOR_CMD", "CurrentCmd"))
@@ -127,7 +127,7 @@ def simulate(runway: str = "dry", v0: float = 72.0, abs_variant: str = "blf", em
     plant, controllers = _run(cfg, inproc, probe)
     from plant_sim.ideal import ideal_stop
 
-    m = dict(plant.recorder.metrics.result(0.001))
+    m = dict(plant.recorder.results(0.001)["metrics"])
     ideal_t, ideal_x = ideal_stop(plant_cfg, v0)
     m["stop_time_s"], m["stop_distance_m"] = plant.plant.stop_time, plant.plant.stop_distance
     m["ideal_stop_time_s"], m["ideal_stop_distance_m"] = ideal_t, ideal_x
@@ -184,4 +184,4 @@ def ema_bench(signal: str = "sine", freq: float = 2.0, low: float = 70.0, high: 
     plant, controllers = _run(cfg, inproc, probe)
     info = {"signal": signal, "freq": freq, "low": low, "high": high, "ema_variant": ema_variant,
             "duration": duration, "settle": settle, "ema_overflows": getattr(controllers[-1].state, "ovf", 0)}
-    return Result(tr, plant.recorder.metrics.result(0.001), info)
+    return Result(tr, plant.recorder.results(0.001)["metrics"], info)

@@ -215,6 +215,25 @@ def fault_report(out: Path) -> list[dict]:
     return [{"run": extra}] + rows
 
 
+def report_lines(summary: dict) -> list[str]:
+    """The fault events and the fault report of a run's summary, one line each, for the terminal."""
+    lines = [f"fault: {line}" for line in summary.get("fault_events", [])]
+    report = summary.get("faults_report") or []
+    if not report:
+        return lines
+    run = report[0]["run"]
+    for row in report[1:]:
+        lat = row.get("detection_latency_ms")
+        lines.append(f"fault {row['index']} {row['type']} {row['target']} at {row['onset_s']} s: "
+                     f"detected by {row.get('detector') or '-'} after {lat if lat is not None else '-'} ms; "
+                     f"{row.get('reaction') or ''}; max pressure {row.get('max_pressure_kg')} kg, "
+                     f"max slip {row.get('max_slip')}"
+                     + (f"; injected {row['frames_injected']} frames" if 'frames_injected' in row else ""))
+    lines.append(f"frames: sent {run['frames_tx_all_nodes']}, in the log {run['log_frames']}, lost "
+                 f"{run['frames_lost']}; rejected {run['frames_rejected']} {run['rejected_by_reason']}")
+    return lines
+
+
 def scalar_metrics(report: list[dict]) -> dict:
     """Flat metrics of a fault report for criteria (first fault row = the scenario's fault)."""
     run = report[0]["run"]

@@ -128,6 +128,24 @@ def parse_faults(items, where: str = "faults") -> list[dict]:
     return out
 
 
+def load_faults_file(path: str | None) -> list:
+    """The [[faults]] tables of a faults file (validated later, with the run: RunConfig.validate)."""
+    if not path:
+        return []
+    from tools.tomlio import load_toml
+
+    data = load_toml(path, f"faults file {path}")
+    unknown = sorted(set(data) - {"faults"})
+    if unknown:
+        raise UserError(f"faults file {path}: unknown table(s) {', '.join(unknown)}; write each fault as a "
+                        "[[faults]] table (docs/failsafe.md)")
+    faults = data.get("faults")
+    if not isinstance(faults, list) or not faults:
+        raise UserError(f"faults file {path} has no [[faults]] table: add at least one, e.g. [[faults]] "
+                        "type = \"drop\" message = \"EMA_STATUS\" start = 1.0 end = 3.0")
+    return list(faults)
+
+
 def tick_of(t: float) -> int:
     return int(round(t / DT))
 

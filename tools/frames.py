@@ -253,11 +253,16 @@ class E2EConfig:
         return cfg
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class MessageRx:
     """Receive state of one message at one node. `values` is updated in place by every accepted frame."""
 
     codec: MessageCodec
+    length: int = 0                                     # the codec's, read per frame
+    e2e: bool = False
+    secured: tuple | None = None                        # (kind, SecuredPdu) when SecOC-secured
+    lazy: bool = False                                  # keep the accepted bytes only (decoded by whoever reads them)
+    data: bytes = b""                                   # the last accepted frame's payload
     last_counter: int | None = None
     last_ok_tick: int | None = None
     values: dict = field(default_factory=dict)
@@ -286,7 +291,8 @@ class RxValidator:
     machine is VALID."""
 
     def __init__(self, db: BusDatabase, node: str | tuple[str, ...], freshness_cycles: int = 3,
-                 e2e: "E2EConfig | None" = None, secoc=None, report: tuple[str, ...] | None = None) -> None:
+                 e2e: "E2EConfig | None" = None, secoc=None, report: tuple[str, ...] | None = None,
+                 lazy: set[str] | frozenset = frozenset()) -> None:
         self.db = db
         self.nodes = (node,) if isinstance(node, str) else tuple(node)
         self.freshness_cycles = freshness_cycles
@@ -309,6 +315,11 @@ class RxValidator:
         self.monitor_rejected = 0
         # frame id -> (kind, SecuredPdu): kind "in_frame" | "authentic" | "carrier"
         self._secured = secoc.secured_ids() if secoc is not None else {}
+        # `lazy`: messages only monitored (a bus monitor checks them but acts on none of their values): their
+        # accepted bytes are kept and decoded by whoever reads them (`current`), off the receive path
+        for fid, entry in self.rx.items():
+            entry.length, entry.e2e, entry.secured = entry.codec.length, entry.codec.e2e, self._secured.get(fid)
+            entry.lazy = entry.codec.name in lazy
 
     def reject(self, entry: MessageRx, reason: str) -> None:
         entry.rejected[reason] += 1
@@ -321,7 +332,7 @@ class RxValidator:
         """A frame this node sent itself, intact by construction: its values and counter, without the checks."""
         entry = self.rx.get(fid)
         if entry is not None:
-            if entry.codec.e2e:
+            if entry.e2e:
                 entry.last_counter = data[1] & 0xF
             self.commit(entry, data, tick)
 
@@ -338,17 +349,22 @@ class RxValidator:
         return None
 
     def commit(self, entry: MessageRx, data: bytes, tick: int) -> MessageRx:
-        entry.codec.decode_into(data, entry.values)
+        entry.data = data
+        if not entry.lazy:
+            entry.codec.decode_into(data, entry.values)
         entry.last_ok_tick = tick
         entry.accepted += 1
         if self.e2e is not None:
-            if entry.base_tick is None:
-                entry.base_tick = tick
-                entry.next_window = 0
-                entry.state = E2E_VALID
-                entry.transitions.append((tick, E2E_VALID))
-            entry.ok_windows.add((tick - entry.base_tick) // entry.cycle_ticks)
+            self._e2e_commit(entry, tick)
         return entry
+
+    def _e2e_commit(self, entry: MessageRx, tick: int) -> None:
+        if entry.base_tick is None:
+            entry.base_tick = tick
+            entry.next_window = 0
+            entry.state = E2E_VALID
+            entry.transitions.append((tick, E2E_VALID))
+        entry.ok_windows.add((tick - entry.base_tick) // entry.cycle_ticks)
 
     def accept(self, frame: Frame, tick: int) -> MessageRx | None:
         """Check one frame; store its raw values if good. Returns the message state if accepted."""
@@ -363,25 +379,34 @@ class RxValidator:
                 self.unknown_ids += 1
                 self.frames_rejected += 1
             return None          # a known frame for another node: broadcast bus, not ours to judge
-        codec = entry.codec
         if remote:
             self.reject(entry, "flags")
             return None
-        if dlc != codec.length or len(data) != dlc:
+        if dlc != entry.length or len(data) != dlc:
             self.reject(entry, "dlc")
             return None
-        if codec.e2e and not codec.crc_ok(data):
-            self.reject(entry, "crc")
-            return None
-        secured = self._secured.get(fid)
-        if secured is not None:
-            return self.secoc.accept(self, entry, data, tick, *secured)
-        if codec.e2e:
-            reason = self.counter_reason(entry, data)
-            if reason is not None:
-                self.reject(entry, reason)
+        if entry.e2e:
+            if not entry.codec.crc_ok(data):
+                self.reject(entry, "crc")
                 return None
-        return self.commit(entry, data, tick)
+            if entry.secured is not None:
+                return self.secoc.accept(self, entry, data, tick, *entry.secured)
+            counter = data[1] & 0xF
+            last = entry.last_counter
+            entry.last_counter = counter
+            if last is not None and (counter - last) & 0xF != 1:
+                self.reject(entry, "counter_repeated" if counter == last else "counter_skipped")
+                return None
+        elif entry.secured is not None:
+            return self.secoc.accept(self, entry, data, tick, *entry.secured)
+        entry.data = data
+        if not entry.lazy:
+            entry.codec.decode_into(data, entry.values)
+        entry.last_ok_tick = tick
+        entry.accepted += 1
+        if self.e2e is not None:
+            self._e2e_commit(entry, tick)
+        return entry
 
     def _run_state_machine(self, entry: MessageRx, tick: int) -> None:
         cfg = self.e2e
@@ -438,6 +463,13 @@ class RxValidator:
 
     def values(self, name: str) -> dict:
         return self.by_name[name].values
+
+    def current(self, name: str) -> dict:
+        """The raw values of a message's last accepted frame (decoded now for a lazy message)."""
+        entry = self.by_name[name]
+        if entry.lazy and entry.accepted:
+            entry.codec.decode_into(entry.data, entry.values)
+        return entry.values
 
     def rejected_by_reason(self, monitored: bool = False) -> dict:
         """Rejections by reason: of the reported messages (with unknown ids and error frames), or with

@@ -87,17 +87,19 @@ class NodeDied(Exception):
 class BusServer:
     """The default bus's relay process, on a Unix socket in a private temporary directory."""
 
-    def __init__(self) -> None:
+    def __init__(self, realtime: bool = False) -> None:
         self.dir = tempfile.mkdtemp(prefix="abs-hil-bus-")
         self.path = os.path.join(self.dir, "bus.sock")
         read_fd, write_fd = os.pipe()
-        self.proc = subprocess.Popen([sys.executable, "-m", "tools.busserver", self.path, str(write_fd)],
-                                     pass_fds=(write_fd,), start_new_session=True)
+        args = [sys.executable, "-m", "tools.busserver", self.path, str(write_fd), "-"] + (["--realtime"] * realtime)
+        self.proc = subprocess.Popen(args, pass_fds=(write_fd,), start_new_session=True)
         os.close(write_fd)
         import select
 
         ready, _, _ = select.select([read_fd], [], [], 30.0)
-        ok = bool(ready) and os.read(read_fd, 16).startswith(b"ready")
+        line = os.read(read_fd, 4096) if ready else b""
+        ok = line.startswith(b"ready")
+        self.realtime_setup = json.loads(line[6:]) if ok and line[6:].strip() else None
         os.close(read_fd)
         if not ok:
             self.stop()
@@ -142,17 +144,6 @@ def preflight(cfg: RunConfig) -> None:
             open_port(spec, name).close()
 
 
-def run_processes(cfg: RunConfig, start_server: bool) -> dict:
-    """Run one scenario as separate processes; returns the summary (also written to summary.json).
-    A run with faults goes to tools.faultrun.run_with_faults (intruder node, planned node deaths, fault report)."""
-    if cfg.faults:
-        from tools.faultrun import run_with_faults
-
-        return run_with_faults(cfg, start_server)
-    summary, _codes = launch(cfg, start_server)
-    return summary
-
-
 def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, watch=None):
     """Start the bus server (if asked), the controllers and `extra_roles`, then the plant; watch them with
     `watch(nodes, cfg_path)` (default: stop at the first unexpected death); stop them all; write the summary.
@@ -160,7 +151,7 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     node_class = node_class or NodeProcess
     out = prepare_out(Path(cfg.out))
     preflight(cfg)
-    server = BusServer() if start_server else None
+    server = BusServer(realtime=cfg.realtime) if start_server else None
     if server is not None:
         for spec in cfg.buses.values():
             spec["kwargs"] = {**spec.get("kwargs", {}), "socket": server.path}
@@ -193,7 +184,8 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
             node.close()
     wall = time.monotonic() - started
     exit_codes = {n.role: n.proc.returncode for n in nodes}
-    return finish_run(cfg, out, wall, "multi-process", exit_codes, failure, interrupted), exit_codes
+    extra = {"realtime_setup": {"server": server.realtime_setup}} if server is not None and server.realtime_setup else {}
+    return finish_run(cfg, out, wall, "multi-process", exit_codes, failure, interrupted, extra), exit_codes
 
 
 def _raise_interrupt(_signum, _frame):
@@ -250,7 +242,8 @@ def _stop_all(nodes: list[NodeProcess]) -> None:
 
 
 def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: str,
-               exit_codes: dict[str, int | None], failure: str | None, interrupted: bool) -> dict:
+               exit_codes: dict[str, int | None], failure: str | None, interrupted: bool,
+               extra: dict | None = None) -> dict:
     """Merge the nodes' stats (outputs and metrics were computed during the run) into summary.json."""
     stats = {}
     for role in ["plant"] + list(cfg.controller_roles):
@@ -306,6 +299,11 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
     }
     if "jitter" in plant:
         summary["tick_jitter_ms"] = plant["jitter"]
+        ticks = plant.get("ticks") or 0
+        summary["deadline_miss_fraction"] = round(summary["deadline_misses"] / ticks, 6) if ticks else None
+        setup = {role: st["realtime_setup"] for role, st in stats.items() if st.get("realtime_setup")}
+        setup.update((extra or {}).get("realtime_setup", {}))
+        summary["realtime_setup"] = setup
     if plant.get("bus_load"):
         summary["bus_load"] = plant["bus_load"]
     if cfg.mode == "ema-bench":

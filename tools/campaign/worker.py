@@ -12,7 +12,6 @@ import signal
 import sys
 import time
 import traceback
-import uuid
 from pathlib import Path
 
 from tools.campaign import criteria as crit
@@ -65,9 +64,9 @@ def build_run_config(sc: Scenario, run_dir: Path) -> tuple[RunConfig, bool]:
         cfg.abs_runway = abs_calibration(v)["runway"]
     start_server = False
     if v["mil"]:
-        tag = uuid.uuid4().hex[:8]
-        cfg.buses = {b: {"interface": "virtual", "channel": f"abs-hil-{tag}-{b}", "bitrate": None, "kwargs": {}}
-                     for b in ("brake", "actuator")}
+        from tools.mil import inprocess_buses
+
+        cfg.buses = inprocess_buses()
     elif v["bus"] == "private":
         cfg.buses, start_server = local_buses(""), True
     else:
@@ -101,9 +100,8 @@ def _short(v) -> str:
 
 
 def execute(sc: Scenario, out_root: str | Path) -> dict:
-    """Run one scenario in this process (the launcher starts the nodes as processes unless mil; with faults
-    it hands over to tools.faultrun.run_with_faults) and return its campaign block; None-complete when
-    interrupted."""
+    """Run one scenario from this process (tools.runs.run: MIL here, else the nodes as processes, with the
+    fault runner when it has faults) and return its campaign block; None-complete when interrupted."""
     from tools.campaign.metrics import extract
 
     run_dir = scenario_dir(out_root, sc)
@@ -116,14 +114,9 @@ def execute(sc: Scenario, out_root: str | Path) -> dict:
     (run_dir / "scenario.json").write_text(json.dumps(sc.to_dict(), indent=2, default=str))
     try:
         cfg, start_server = build_run_config(sc, run_dir)
-        if sc.values["mil"]:
-            from tools.mil import run_mil
+        from tools.runs import run
 
-            summary = run_mil(cfg)
-        else:
-            from tools.launcher import run_processes
-
-            summary = run_processes(cfg, start_server)
+        summary = run(cfg, start_server)
     except KeyboardInterrupt:
         block["failure"] = "interrupted"
         return block

@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import re
+import sys
 import uuid
 
 from tools.canbus import LOCAL_INTERFACE, known_interface, python_can_config, valid_interfaces
 from tools.errors import UserError
 from tools.scenario import RunConfig, local_buses
+
+REALTIME_MISS_LIMIT = 0.001      # a real-time run with more missed deadlines than this fraction of its ticks
 
 
 def add_bus_args(parser) -> None:
@@ -24,6 +27,9 @@ def add_bus_args(parser) -> None:
 def add_run_args(parser) -> None:
     parser.add_argument("--out", default="runs/latest", help="output folder (default runs/latest)")
     parser.add_argument("--realtime", action="store_true", help="follow the monotonic clock instead of lockstep")
+    parser.add_argument("--strict-realtime", action="store_true",
+                        help=f"with --realtime: exit 1 when more than {REALTIME_MISS_LIMIT:.1%} of the ticks missed "
+                             "their deadline (otherwise a warning line)")
     parser.add_argument("--mil", action="store_true",
                         help="all nodes in one process (model in the loop), frames on an in-process router "
                              "(with -i virtual: on python-can's virtual interface)")
@@ -87,20 +93,32 @@ def resolve_buses(args) -> tuple[dict, bool]:
 
 
 def execute(cfg: RunConfig, args) -> int:
+    if getattr(args, "strict_realtime", False) and not cfg.realtime:
+        raise UserError("--strict-realtime checks a real-time run's deadlines: add --realtime")
     cfg.buses, start_server = resolve_buses(args)
     cfg.validate()
-    if args.mil:
-        from tools.mil import run_mil
+    from tools.runs import run
 
-        summary = run_mil(cfg)
-    else:
-        from tools.launcher import run_processes
-
-        summary = run_processes(cfg, start_server)
+    summary = run(cfg, start_server)
     print_summary(summary, cfg)
     if summary.get("interrupted"):
         return 130
-    return 1 if summary.get("failure") else 0
+    if summary.get("failure"):
+        return 1
+    if not realtime_held(summary):
+        print(f"warning: the real-time run missed {summary['deadline_misses']} deadlines "
+              f"({summary['deadline_miss_fraction']:.2%} of its ticks, above {REALTIME_MISS_LIMIT:.1%}); tick jitter "
+              f"p99 {summary['tick_jitter_ms']['p99_ms']} ms, max {summary['tick_jitter_ms']['max_ms']} ms",
+              file=sys.stderr)
+        if getattr(args, "strict_realtime", False):
+            return 1
+    return 0
+
+
+def realtime_held(summary: dict) -> bool:
+    """A lockstep run, or a real-time run that missed at most REALTIME_MISS_LIMIT of its deadlines."""
+    fraction = summary.get("deadline_miss_fraction")
+    return summary.get("time_mode") != "realtime" or fraction is None or fraction <= REALTIME_MISS_LIMIT
 
 
 def print_summary(summary: dict, cfg: RunConfig) -> None:

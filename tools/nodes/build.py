@@ -24,13 +24,12 @@ ROLES = ("plant", "abs", "ema", "siggen", "intruder")
 @dataclass
 class InProcess:
     """What an in-process run gives instead of files (tools/closedloop.py): calibration dicts (already merged),
-    plant overrides, a pilot demand function, and where the recorder's per-tick samples go."""
+    plant overrides, a pilot demand function, the EMA bench's settle time; `write_files` for MIL runs."""
 
     abs_calibration: dict | None = None
     ema_calibration: dict | None = None
     plant_overrides: dict | None = None
     pilot: Callable[[float], float] | None = None
-    trace: Callable | None = None
     write_files: bool = False
     bench_settle_s: float | None = None
 
@@ -177,11 +176,20 @@ def run_limits(cfg: RunConfig, inproc: InProcess | None = None) -> dict:
             "v_cutout": cal.get("logic", {}).get("v_cutout_mps")}
 
 
+def recorder_process(inproc: InProcess | None) -> bool:
+    """Where the recorder runs: beside an in-process run (MIL: its loop keeps one core busy, the writer gets the
+    other), inside the plant node's process when the nodes are processes of their own (four busy processes share
+    the cores already). ABS_HIL_RECORDER=process|inprocess overrides it (developers)."""
+    choice = os.environ.get("ABS_HIL_RECORDER")
+    if choice in ("process", "inprocess"):
+        return choice == "process"
+    return inproc is not None
+
+
 def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str],
                     inproc: InProcess | None = None) -> PlantNode:
     from plant_sim import Plant, load_config
     from plant_sim.pilot import Profile, constant
-    from tools.canbus import open_log
     from tools.faults import runway_with_jumps
     from tools.nodes.recorder import RunRecorder
     from tools.runmetrics import EMA_SETTLE_S, BenchMetrics, BrakingMetrics
@@ -210,10 +218,17 @@ def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str
     files = inproc is None or inproc.write_files
     out = Path(cfg.out)
     keys = secoc_keys(cfg)
-    recorder = RunRecorder(db, open_log(out / cfg.log_name) if files else None,
-                           out / "signals.csv" if files else None, out / "plant.csv" if files else None,
-                           log_channels, metrics=metrics, trace=inproc.trace if inproc is not None else None,
-                           busload=files)
+    if files and recorder_process(inproc):
+        from tools.nodes.writer import RecorderPipe
+
+        recorder = RecorderPipe({"dbc": str(db.path), "log_path": out / cfg.log_name, "signals_path": out / "signals.csv",
+                                 "truth_path": out / "plant.csv", "log_channels": log_channels, "metrics": metrics,
+                                 "busload": True, "dt": 0.001})
+    elif files:
+        recorder = RunRecorder(db, out / cfg.log_name, out / "signals.csv", out / "plant.csv", log_channels,
+                               metrics=metrics, busload=True)
+    else:
+        recorder = RunRecorder(db, None, None, None, log_channels, metrics=metrics, busload=False)
     return PlantNode(db, plant, pilot, expected, senders, recorder, ema_only=ema_only,
                      stop_at_standstill=not ema_only, duration=cfg.duration, max_duration=cfg.max_duration,
                      faults=cfg.faults, seed=cfg.seed, secoc_keys=keys,

@@ -5,6 +5,7 @@ from tools.frames import TICK_MESSAGES, BusDatabase, Frame, RxValidator
 
 Outgoing = tuple[str, int, bytes]  # (bus, arbitration id, data)
 MAX_DEFERRED = 256                 # frames held back while a tick has reached only some buses
+NOTHING: tuple = ()                # what a frame that triggers no tick makes a node send
 
 
 class PlannedFault(Exception):
@@ -122,24 +123,25 @@ class ControllerNode(BusNode):
     def handle(self, frame: Frame) -> list[Outgoing]:
         """One received frame in; the frames to send because of it out (a tick's outputs, or nothing)."""
         self.frames_rx += 1
-        bus = self.tick_ids.get(frame.arbitration_id)
-        if bus is None or bus != frame.bus:
-            if self.lockstep and self.last_tick_on_bus:
-                ahead = self.last_tick_on_bus.get(frame.bus)
+        bus = self.tick_ids.get(frame[0])
+        if bus is None or bus != frame[3]:
+            seen = self.last_tick_on_bus
+            if seen and self.lockstep:
+                ahead = seen.get(frame[3])
                 if ahead is not None and ahead != self.last_fired and len(self._deferred) < MAX_DEFERRED:
                     # This bus has delivered tick k but another has not yet: what follows the tick frame on
                     # this bus belongs to tick k's answers, not to its inputs. Keep it until tick k has run.
                     self._deferred.append(frame)
-                    return []
+                    return NOTHING
             self.validator.accept(frame, self.current_tick)
-            return []
+            return NOTHING
         if frame.dlc != self.tick_len[frame.arbitration_id] or frame.is_remote or frame.is_error \
                 or len(frame.data) != frame.dlc:
             self.bad_tick_frames += 1
-            return []
+            return NOTHING
         tick, stop = record_tick(self, frame, bus)
         if not self.lockstep or tick is None:
-            return []
+            return NOTHING
         self.last_fired = tick
         out = self.on_tick(tick)
         if self._deferred:

@@ -108,10 +108,11 @@ def run_virtual(plant, plant_link, controllers: list[tuple[object, object]]) -> 
 
 
 # ---------------------------------------------------------------------------------- one node per process
-def run_controller(node, link, realtime: bool, should_exit=lambda: False) -> None:
-    """A controller process: lockstep (tick frames drive it) or real time (its own timer)."""
+def run_controller(node, link, realtime: bool, should_exit=lambda: False, stats: dict | None = None) -> None:
+    """A controller process: lockstep (tick frames drive it) or real time (its own timer; `stats` gets what the
+    OS granted, tools/nodes/rt.py)."""
     if realtime:
-        return _run_controller_realtime(node, link, should_exit)
+        return _run_controller_realtime(node, link, should_exit, {} if stats is None else stats)
     started = False
     last_heard = time.monotonic()
     with quiet_gc():
@@ -181,23 +182,34 @@ def linger(plant, link) -> None:
         plant.recorder.frames(late, [t] * len(late), own=False)
 
 
-def _run_controller_realtime(node, link, should_exit) -> None:
+def _run_controller_realtime(node, link, should_exit, stats: dict) -> None:
     """Free-running on the node's own timer, aligned once to the plant's time base: the first tick frame
     k0 heard at wall time w0 sets tick k to fall at w0 + (k - k0)·dt (as an ECU syncs to a time master).
     So counters, freshness values and the plant's ticks share one numbering."""
+    from tools.nodes import rt
+
     period = BASE_PERIOD_MS / 1000.0
-    waited = time.monotonic()
-    while not node.last_tick_on_bus:
-        if should_exit():
-            return
-        if time.monotonic() - waited > START_TIMEOUT_S:
-            raise TimeoutError(f"{node.name}: no tick frame from the plant for {START_TIMEOUT_S:.0f} s")
-        node.handle_many(link.recv(0.2))
-    tick = max(node.last_tick_on_bus.values())
-    start = time.monotonic() - tick * period
-    with quiet_gc():
+
+    def poll(timeout: float) -> None:
+        frames = link.recv(timeout)
+        if frames:
+            node.handle_many(frames)
+
+    with quiet_gc():              # collected before time starts: a collection is a pause of tens of ms
+        # real-time scheduling only now, after the start-up work: the kernel's RT throttling would stop every
+        # FIFO task for the rest of a second once they had used 95 % of it (seen: a 60 ms stall at the start)
+        stats["realtime_setup"] = rt.configure(node.name)
+        waited = time.monotonic()
+        while not node.last_tick_on_bus:
+            if should_exit():
+                return
+            if time.monotonic() - waited > START_TIMEOUT_S:
+                raise TimeoutError(f"{node.name}: no tick frame from the plant for {START_TIMEOUT_S:.0f} s")
+            poll(0.2)
+        tick = max(node.last_tick_on_bus.values())
+        start = time.monotonic() - tick * period
         while not should_exit():
-            receive_until(link, start + tick * period, node.handle_many)
+            rt.wait_until(start + tick * period, poll)
             if node.stop_requested:
                 link.send(node.on_tick(tick))
                 node.done = True
@@ -210,6 +222,11 @@ class JitterStats:
     def __init__(self) -> None:
         self.lateness: list[float] = []
 
+    def dump(self, path) -> None:
+        """Developers: each tick's lateness in ms, one per line (ABS_HIL_JITTER_DUMP=FILE)."""
+        with open(path, "w") as f:
+            f.write("\n".join(f"{1000.0 * x:.4f}" for x in self.lateness) + "\n")
+
     def summary(self) -> dict:
         if not self.lateness:
             return {"p50_ms": 0.0, "p99_ms": 0.0, "max_ms": 0.0}
@@ -221,26 +238,38 @@ class JitterStats:
         return {"p50_ms": pct(0.5), "p99_ms": pct(0.99), "max_ms": round(1000.0 * data[-1], 4)}
 
 
-def run_plant_realtime(plant, link, should_exit=lambda: False) -> JitterStats:
-    """Real time: tick k starts at start + k·dt by the monotonic clock; a tick that starts a full
-    period late is a missed deadline. Nodes free-run; the plant applies whatever arrived."""
+def run_plant_realtime(plant, link, should_exit=lambda: False, stats: dict | None = None) -> JitterStats:
+    """Real time: tick k starts at start + k·dt by the monotonic clock (a sleep, then a short spin: tools/nodes/rt.py);
+    a tick that starts a full period late is a missed deadline. Nodes free-run; the plant applies whatever
+    arrived."""
+    from tools.nodes import rt
+
     period = BASE_PERIOD_MS / 1000.0
     jitter = JitterStats()
-    start = time.monotonic()
-    wall0 = time.time()
+
+    def poll(timeout: float) -> None:
+        frames = link.recv(timeout)
+        if frames:
+            plant.on_frames(frames)
+
     tick = 0
     with quiet_gc():
+        setup = rt.configure("plant")
+        if stats is not None:
+            stats["realtime_setup"] = setup
+        start = time.monotonic()
+        wall0 = time.time()
         while not should_exit():
             deadline = start + tick * period
-            receive_until(link, deadline, plant.on_frames)
+            rt.wait_until(deadline, poll)
             late = time.monotonic() - deadline
             jitter.lateness.append(late)
             if late > period:
                 plant.deadline_misses += 1
-            wall = wall0 + (time.monotonic() - start)
+            wall = wall0 + (deadline - start) + late
             plant.flush_replies(wall)
             link.send(plant.begin_tick(tick, wall))
-            plant.end_tick_realtime(tick, wall0 + (time.monotonic() - start))
+            plant.end_tick_realtime(tick, wall)
             if plant.stop_sent:
                 receive_until(link, time.monotonic() + 0.05, plant.on_frames)   # the nodes' last answers
                 plant.flush_replies(wall0 + (time.monotonic() - start))

@@ -46,7 +46,9 @@ class PlantNode:
             from tools.secoc import SecocRx, secured_pdus
 
             monitor_secoc = SecocRx(db, secoc_keys, list(secured_pdus(db)))
-        self.validator = RxValidator(db, MONITORED, secoc=monitor_secoc, report=roles)
+        acted_on = {"PRESSURE_CMD"} if actuator == "ideal" else {"MOTOR_CMD"}
+        self.validator = RxValidator(db, MONITORED, secoc=monitor_secoc, report=roles,
+                                     lazy={c.name for c in db.by_id.values()} - acted_on)
         self.expected = [db[n] for n in expected]
         self.sender_of = senders                   # message name -> node name (for deadline reports)
         self.expected_counter = {c.frame_id: 0 for c in self.expected}
@@ -77,8 +79,11 @@ class PlantNode:
         self.u_supply_nominal = getattr(getattr(plant, "cfg", None), "U_supply", None)
         self.linger_s = linger_s
         self.recorder = recorder
-        if recorder is not None:
-            recorder.attach(self.validator)
+        from tools.nodes.recorder import signal_codecs
+
+        # the recorder's row of tick k: the payloads accepted anew since the last row, by signals.csv slot
+        self._row_entries = [self.validator.rx[c.frame_id] for c in signal_codecs(db)]
+        self._row_seen = [0] * len(self._row_entries)
         self._pending: list = []
         self.duration = duration
         self.max_duration = max_duration
@@ -169,7 +174,14 @@ class PlantNode:
         for codec in self.tick_tx:
             out.append((codec.bus, codec.frame_id, tick_data))
         if self.recorder is not None:
-            self.recorder.row(tick, tick * DT if t_row is None else t_row)
+            changed = []
+            seen = self._row_seen
+            for i, entry in enumerate(self._row_entries):
+                n = entry.accepted
+                if n != seen[i]:
+                    seen[i] = n
+                    changed.append((i, entry.data))
+            self.recorder.row(tick, tick * DT if t_row is None else t_row, changed)
         self.arrived = set()
         self.replies = []
         self.own = out
@@ -179,15 +191,17 @@ class PlantNode:
     def on_frame(self, frame: Frame) -> None:
         self.frames_rx += 1
         self.replies.append(frame)
-        self.validator.accept(frame, self.ticks)
-        fid = frame.arbitration_id
+        accepted = self.validator.accept(frame, self.ticks)
+        fid = frame[0]
         expected = self.expected_counter.get(fid)
-        if expected is not None and not frame.is_extended:
+        if expected is not None and not frame[5]:
             # A node's answer for this tick: intact (DLC, CRC) and carrying the counter value due now,
-            # so a late answer to an earlier tick is not taken for this one.
+            # so a late answer to an earlier tick is not taken for this one. (Intact but refused by the receive
+            # checks, e.g. a counter jump after a dropped frame, still answers the tick.)
+            data = frame[1]
             codec = self.db.by_id[fid]
-            data = frame.data
-            if len(data) == codec.length and codec.crc_ok(data) and (data[1] & 0xF) == expected:
+            if (accepted is not None or (len(data) == frame[2] == codec.length and codec.crc_ok(data))) \
+                    and (data[1] & 0xF) == expected:
                 self.arrived.add(fid)
 
     def on_frames(self, frames: list[Frame]) -> None:
@@ -305,7 +319,7 @@ class PlantNode:
 
     def stats(self) -> dict:
         last = self.plant.truth_row()
-        rec = self.recorder
+        rec = self.recorder.results(DT) if self.recorder is not None else {}
         out = {
             "name": "plant",
             "frames_tx": self.frames_tx,
@@ -322,15 +336,13 @@ class PlantNode:
             "lost_nodes": sorted(self.lost_nodes),
             "stop_time_s": self.stop_time_s,
             "stop_distance_m": self.stop_distance_m if self.stop_distance_m is not None else last[7],
-            "log_frames": rec.log.frames if rec is not None and rec.log is not None else 0,
-            "signals_rows": rec.rows if rec is not None else 0,
+            "log_frames": rec.get("log_frames", 0),
+            "signals_rows": rec.get("signals_rows", 0),
             "e2e": self.validator.e2e_report(),
             "faults": {**(self.injector.stats() if self.injector else {}),
                        "sensor_first_tick": self.sensor_faults.stats()["first_tick"]},
         }
-        if rec is not None and rec.metrics is not None:
-            out["metrics"] = rec.metrics.result(DT)
-        if rec is not None and rec.load is not None:
-            out["bus_load"] = {bus: {k: e[k] for k in ("frames", "bits", "duration_s", "load")}
-                               for bus, e in rec.load.result().items()}
+        for key in ("metrics", "bus_load"):
+            if key in rec:
+                out[key] = rec[key]
         return out

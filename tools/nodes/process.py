@@ -47,8 +47,10 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             announce()
             loop_started = time.monotonic()
             if cfg.realtime:
-                jitter = engine.run_plant_realtime(node, link, lambda: stop["flag"])
+                jitter = engine.run_plant_realtime(node, link, lambda: stop["flag"], stats)
                 stats["jitter"] = jitter.summary()
+                if os.environ.get("ABS_HIL_JITTER_DUMP"):
+                    jitter.dump(os.environ["ABS_HIL_JITTER_DUMP"])
             else:
                 engine.run_plant_lockstep(node, link, cfg.tick_timeout_s, lambda: stop["flag"])
             stats["loop_wall_s"] = round(time.monotonic() - loop_started, 4)
@@ -56,7 +58,7 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             node = build.make_controller_node(role, cfg, db)
             link = open_link({b: cfg.bus_spec(b) for b in node.buses})
             announce()
-            engine.run_controller(node, link, cfg.realtime, lambda: stop["flag"])
+            engine.run_controller(node, link, cfg.realtime, lambda: stop["flag"], stats)
         stats["interrupted"] = stop["flag"]
     except Exception as exc:
         from tools.nodes.controller_node import PlannedFault

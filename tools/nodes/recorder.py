@@ -11,9 +11,9 @@
 - the run's metrics (tools/runmetrics.py): each tick's truth row with the commands of the same tick's row;
 - the measured bus load (exact bit stuffing, tools/busload.py), per bus.
 
-Taking a row costs a copy of the receive buffers that changed since the last one; everything else (text,
-metrics, bit stuffing) happens in `drain`, which the loops call after the next tick has been sent, so it
-overlaps the controllers' computation instead of adding to the tick.
+The plant hands over the payloads of the messages accepted anew since the last row; everything else (decoding,
+text, metrics, bit stuffing) happens in `drain`, in a process of its own when files are written
+(tools/nodes/writer.py), so it runs beside the loop instead of in it.
 """
 from __future__ import annotations
 
@@ -37,25 +37,34 @@ def _segment_format(codec):
     return namespace["fmt"]
 
 
+def signal_codecs(db: BusDatabase) -> list:
+    """The messages of signals.csv, in column order (by frame id; the tick frames carry no signal)."""
+    return [c for c in sorted(db.by_id.values(), key=lambda c: c.frame_id) if c.name not in TICK_MESSAGES.values()]
+
+
 class RunRecorder:
-    def __init__(self, db: BusDatabase, log, signals_path: Path | None, truth_path: Path | None,
-                 log_channels: dict[str, str], metrics=None, trace=None, busload: bool = True) -> None:
+    """The outputs of one run from what the plant node hands over: rows as (slot, payload) of the messages that
+    changed (slots: `signal_codecs` order), truth rows, and the frames of each tick."""
+
+    def __init__(self, db: BusDatabase, log_path: Path | None, signals_path: Path | None, truth_path: Path | None,
+                 log_channels: dict[str, str], metrics=None, busload: bool = True) -> None:
         from plant_sim import CSV_COLUMNS
 
-        self.log = log
+        if log_path is not None:
+            from tools.canbus import open_log
+
+            self.log = open_log(log_path)
+        else:
+            self.log = None
         self.channels = log_channels
         self.metrics = metrics
-        self.trace = trace                          # in-process runs: a callable(tick, truth_row, values)
         self.rows = 0
-        self.codecs = [c for c in sorted(db.by_id.values(), key=lambda c: c.frame_id)
-                       if c.name not in TICK_MESSAGES.values()]
+        self.codecs = signal_codecs(db)
         self.columns = [f"{c.name}.{s}" for c in self.codecs for s in c.signal_names + ("Counter",) * c.e2e]
         self._formats = [_segment_format(c) for c in self.codecs]
         self._segments = [",".join([""] * (len(c.signal_names) + c.e2e)) for c in self.codecs]
         self._latest: list[dict | None] = [None] * len(self.codecs)       # values as of the last row drained
         self._slot = {c.name: i for i, c in enumerate(self.codecs)}
-        self._entries = None
-        self._seen: list[int] = []
         self._signals = open(signals_path, "w", buffering=1 << 16) if signals_path is not None else None
         if self._signals is not None:
             self._signals.write(",".join(["t", "tick"] + self.columns) + "\n")
@@ -75,22 +84,8 @@ class RunRecorder:
 
             self.load = LoadMeter()
 
-    def attach(self, validator) -> None:
-        """The checking receiver whose accepted values the rows show (the plant's, over every message)."""
-        self._entries = [validator.rx[c.frame_id] for c in self.codecs]
-        self._seen = [-1] * len(self._entries)
-
-    # ---- inputs (cheap: the plant's tick) ----------------------------------------------------
-    def row(self, tick: int, t: float) -> None:
-        """Take tick k's signals row: copies of the receive buffers that changed since the last row."""
-        changed = []
-        seen = self._seen
-        for i, entry in enumerate(self._entries):
-            n = entry.accepted
-            if n != seen[i]:
-                seen[i] = n
-                if n:
-                    changed.append((i, entry.values.copy()))
+    def row(self, tick: int, t: float, changed: list) -> None:
+        """Tick k's signals row: (slot, payload) of each message accepted anew since the last row."""
         self._row_queue.append((tick, t, changed))
 
     def truth(self, tick: int, row: tuple) -> None:
@@ -135,9 +130,12 @@ class RunRecorder:
             self._flush()
 
     def _take_row(self, tick: int, t: float, changed, truth_row) -> None:
-        latest, segments, formats = self._latest, self._segments, self._formats
-        for i, values in changed:
-            latest[i] = values
+        latest, segments, formats, codecs = self._latest, self._segments, self._formats, self.codecs
+        for i, data in changed:
+            values = latest[i]
+            if values is None:
+                values = latest[i] = {}
+            codecs[i].decode_into(data, values)
             segments[i] = formats[i](values)
         if self._signals is not None:
             self._csv_lines.append(f"{t:.6f},{tick}," + ",".join(segments) + "\n")
@@ -147,8 +145,6 @@ class RunRecorder:
         if self.metrics is not None:
             self.metrics.add(truth_row, self.physical("PRESSURE_CMD", "PressureCmd"),
                              self.physical("MOTOR_CMD", "CurrentCmd"))
-        if self.trace is not None:
-            self.trace(tick, truth_row, self)
 
     def physical(self, message: str, signal: str) -> float:
         """A signal's value in the row being taken (nan before its message's first accepted frame)."""
@@ -178,3 +174,13 @@ class RunRecorder:
                 f.close()
         if self.log is not None:
             self.log.close()
+
+    def results(self, dt: float) -> dict:
+        """What the run's summary takes from the recorder (after close)."""
+        out = {"log_frames": self.log.frames if self.log is not None else 0, "signals_rows": self.rows}
+        if self.metrics is not None:
+            out["metrics"] = self.metrics.result(dt)
+        if self.load is not None:
+            out["bus_load"] = {bus: {k: e[k] for k in ("frames", "bits", "duration_s", "load")}
+                               for bus, e in self.load.result().items()}
+        return out

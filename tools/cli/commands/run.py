@@ -5,8 +5,8 @@ import json
 from pathlib import Path
 
 from tools.cli import busopts
-from tools.cli.commands import fault_run
 from tools.errors import UserError
+from tools.faults import load_faults_file
 from tools.scenario import ABS_VARIANTS, EMA_VARIANTS, RunConfig
 
 
@@ -27,8 +27,14 @@ def add_run_args(parser) -> None:
     parser.add_argument("--abs", dest="abs_variant", default="blf", choices=ABS_VARIANTS, help="ABS controller")
     parser.add_argument("--abs-runway", help="runway the ABS's on-board model is calibrated for "
                         "(default: the plant's runway)")
-    fault_run.add_fault_args(parser)
+    add_fault_args(parser)
     busopts.add_run_args(parser)
+
+
+def add_fault_args(parser) -> None:
+    parser.add_argument("--faults", help="TOML file of [[faults]] tables (docs/failsafe.md)")
+    parser.add_argument("--secoc-keys", help="SecOC key file (default keys/secoc_test_keys.toml: TEST keys)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and fault draws")
 
 
 def add_scenario_args(parser) -> None:
@@ -54,7 +60,7 @@ def run(args) -> int:
         pilot_demand_kg=args.pilot_demand_kg, pilot_profile=pilot_points(args.pilot_profile),
         plant_config=args.plant_config,
         abs_calibration=args.abs_calibration, ema_calibration=args.ema_calibration,
-        log_name=args.log_name, tick_timeout_s=args.tick_timeout, faults=fault_run.load_faults(args.faults),
+        log_name=args.log_name, tick_timeout_s=args.tick_timeout, faults=load_faults_file(args.faults),
         secoc_keys=args.secoc_keys, seed=args.seed)
     if cfg.faults and args.mil:
         raise UserError("--faults needs the nodes as separate processes (node faults, the intruder, the fault "
@@ -63,7 +69,10 @@ def run(args) -> int:
     if cfg.faults:
         summary_path = Path(cfg.out) / "summary.json"
         if summary_path.exists():
-            fault_run.print_fault_report(json.loads(summary_path.read_text()))
+            from tools.faultrun import report_lines
+
+            for line in report_lines(json.loads(summary_path.read_text())):
+                print(line)
     return code
 
 
