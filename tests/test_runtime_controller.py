@@ -70,18 +70,18 @@ def test_node_listens_on_the_buses_of_its_dbc_messages():
 def test_malformed_tick_frame_is_counted_and_does_not_tick(bad):
     node, ctl = abs_node()
     out = node.handle(tick_frame(0)._replace(**bad))
-    assert out == [] and ctl.calls == [] and node.ticks_run == 0
+    assert not out and ctl.calls == [] and node.ticks_run == 0
     assert node.frames_rejected == 1 and node.stats()["rejected_by_reason"]["bad_tick"] == 1
     assert node.handle(tick_frame(0)) != []                 # a good tick frame still works afterwards
 
 
 def test_lockstep_tick_waits_for_the_tick_on_every_bus():
     node, ctl = ema_node()
-    assert node.handle(tick_frame(0, "actuator")) == []     # brake tick 0 not there yet
+    assert not node.handle(tick_frame(0, "actuator"))     # brake tick 0 not there yet
     out = node.handle(tick_frame(0, "brake"))
     assert {DB.by_id[fid].name for _, fid, _ in out} == {"MOTOR_CMD", "EMA_STATUS"}
-    assert node.handle(tick_frame(1, "brake")) == []        # actuator still on 0
-    assert node.handle(tick_frame(2, "actuator")) == []     # buses disagree (1 vs 2)
+    assert not node.handle(tick_frame(1, "brake"))        # actuator still on 0
+    assert not node.handle(tick_frame(2, "actuator"))     # buses disagree (1 vs 2)
     assert node.handle(tick_frame(2, "brake")) != []        # both on 2: tick 2 runs
     assert len(ctl.calls) == 2 and node.current_tick == 2
 
@@ -89,14 +89,14 @@ def test_lockstep_tick_waits_for_the_tick_on_every_bus():
 def test_tick_frame_on_the_wrong_bus_does_not_tick():
     node, ctl = abs_node()
     out = node.handle(tick_frame(0, "brake")._replace(bus="actuator"))
-    assert out == [] and ctl.calls == []
+    assert not out and ctl.calls == []
 
 
 def test_repeated_tick_frame_does_not_run_the_tick_twice():
     node, ctl = abs_node()
     first = node.handle(tick_frame(4))
     again = node.handle(tick_frame(4))
-    assert first and again == [] and len(ctl.calls) == 1
+    assert first and not again and len(ctl.calls) == 1
 
 
 def test_outputs_carry_counters_incrementing_by_one_and_valid_crc():
@@ -186,7 +186,7 @@ def test_stop_request_answers_the_tick_and_finishes():
 def test_realtime_node_ignores_tick_frames_except_stop():
     ctl = Recorder(lambda n: {"PRESSURE_CMD": {}, "ABS_STATUS": {}})
     node = ControllerNode(DB, "abs", "ABS", ctl, 2, lockstep=False)
-    assert node.handle(tick_frame(0)) == [] and ctl.calls == []
+    assert not node.handle(tick_frame(0)) and ctl.calls == []
     node.handle(tick_frame(1, stop=True))
     assert node.stop_requested and not node.done
 
@@ -199,7 +199,7 @@ def test_frames_after_a_tick_frame_wait_for_the_tick_on_every_bus():
     old = Frame(cmd.frame_id, cmd.encode({"PressureCmd": 100}, 0), cmd.length, "brake")
     new = Frame(cmd.frame_id, cmd.encode({"PressureCmd": 999}, 1), cmd.length, "brake")
     node.handle(old)
-    assert node.handle(tick_frame(0, "brake")) == []       # the actuator bus has not delivered tick 0 yet
+    assert not node.handle(tick_frame(0, "brake"))       # the actuator bus has not delivered tick 0 yet
     node.handle(new)                                         # the ABS's answer to tick 0, seen early
     assert node.handle(tick_frame(0, "actuator"))            # tick 0 runs now ...
     assert ctl.calls[-1]["PRESSURE_CMD"]["PressureCmd"] == 100   # ... on the frames from before it
