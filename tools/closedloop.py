@@ -194,15 +194,20 @@ def reference_signal(signal: str, freq: float, low: float, high: float) -> Calla
 
 def ema_bench(signal: str = "sine", freq: float = 2.0, low: float = 70.0, high: float = 150.0,
               ema_variant: str = "pid", duration: float = 5.0, ema_overrides: Mapping | None = None,
-              plant_overrides: Mapping | None = None, settle: float = 1.0, ref_period_ms: int = 2) -> Result:
+              plant_overrides: Mapping | None = None, settle: float = 1.0, ref_period_ms: int = 2,
+              ema_calibration: str | Path | None = None) -> Result:
     """EMA plant only (plant_sim.ema.EMA with the plant's sensor formats), reference p* from a signal
-    generator sent every `ref_period_ms` like the ABS. Metrics skip the first `settle` seconds."""
+    generator sent every `ref_period_ms` like the ABS. Metrics skip the first `settle` seconds.
+    The pressure sensor's delay (plant override sensors.pressure.delay, in ticks) is honoured;
+    `ema_calibration` is a calibration file (default calibration/ema.toml) the overrides apply to."""
+    from collections import deque
+
     from plant_sim import load_config
     from plant_sim.ema import EMA
 
     cfg = load_config(overrides=plant_overrides)
     ema = EMA(cfg)
-    ctl = make_ema(load_calibration("ema", overrides={"variant": ema_variant, **(ema_overrides or {})}))
+    ctl = make_ema(load_calibration("ema", ema_calibration, overrides={"variant": ema_variant, **(ema_overrides or {})}))
     st = ctl.init()
     ref = reference_signal(signal, freq, low, high)
     dt = cfg.dt
@@ -212,10 +217,13 @@ def ema_bench(signal: str = "sine", freq: float = 2.0, low: float = 70.0, high: 
     n_ticks = int(round(duration / dt))
     t = 0.0
     F_P, F_I, F_W = sf.MOTOR_FB_PRESSURE_SENSOR, sf.MOTOR_FB_MOTOR_CURRENT, sf.MOTOR_FB_MOTOR_SPEED
+    p_delay = cfg.sensors.pressure.delay
+    p_hist = deque([encode(ema.force_n / cfg.g, F_P)] * (p_delay + 1), maxlen=p_delay + 1)
     for k in range(n_ticks):
         t = k * dt
         p_kg = ema.force_n / cfg.g
-        fb = {"MotorCurrent": encode(ema.i, F_I), "MotorSpeed": encode(ema.w, F_W), "PressureSensor": encode(p_kg, F_P)}
+        p_hist.append(encode(p_kg, F_P))
+        fb = {"MotorCurrent": encode(ema.i, F_I), "MotorSpeed": encode(ema.w, F_W), "PressureSensor": p_hist[0]}
         st, out = ctl.step(st, {"PRESSURE_CMD": pcmd, "MOTOR_FB": fb, "valid": valid})
         i_cmd = decode(out["MOTOR_CMD"]["CurrentCmd"], sf.MOTOR_CMD_CURRENT_CMD)
         tr["t"].append(t)
@@ -231,7 +239,8 @@ def ema_bench(signal: str = "sine", freq: float = 2.0, low: float = 70.0, high: 
             pcmd = {"PressureCmd": encode(ref(t + dt), sf.PRESSURE_CMD_PRESSURE_CMD)}
         ema.step(dt, i_cmd, bool(out["MOTOR_CMD"]["DriveEnable"]))
     k0 = int(round(settle / dt))
-    m = metrics.tracking_metrics(tr["t"][k0:], tr["p_ref"][k0:], tr["p"][k0:], tr["i_cmd"][k0:], dt)
+    m = metrics.tracking_metrics(tr["t"][k0:], tr["p_ref"][k0:], tr["p"][k0:], tr["i_cmd"][k0:], dt,
+                                 current=tr["i"][k0:], r_ohm=cfg.R)
     info = {"signal": signal, "freq": freq, "low": low, "high": high, "ema_variant": ema_variant,
             "duration": duration, "settle": settle, "ema_overflows": st.ovf}
     return Result(tr, m, info)

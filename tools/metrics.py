@@ -9,6 +9,14 @@ Definitions (docs/firmware.md repeats them):
 * ``chattering_index``: RMS of the second difference x[k+1] - 2 x[k] + x[k-1] of a signal sampled at the
   1 ms base tick, in the signal's unit. A smooth 2 Hz, 40 kg-amplitude sine has 0.006 kg; a 1 kg
   sample-to-sample alternation has 4 kg. Applied to the actual pressure (kg) and the current command (A).
+* ``rms_current_a``: RMS of the true motor current (A; plant.csv ``i_motor``), the effort the tracking costs.
+* ``copper_loss_j``: winding heat R * sum(i^2) * dt over the window (J), R the plant's stator resistance.
+* ``corner_mask`` / ``chattering_index_excl_corners``: the chattering index over the samples farther than
+  ``window`` samples from a corner of the reference, a corner being a sample where the reference's second
+  difference at its own update period P (r[k] - 2 r[k-P] + r[k-2P]) exceeds ``threshold`` (default 3 LSB of
+  PressureCmd, 0.1875 kg: a smooth reference's quantisation gives at most 2 LSB; a 2 Hz 70-150 kg sine
+  has 0.025 kg and never triggers it, each corner of a 2 Hz 20-100 kg triangle 1.28 kg). It measures
+  chattering that the reference does not explain; the corners' transients are excluded.
 * ``stop_metrics``: time and distance where v crosses v_stop (linear interpolation).
 * ``max_slip_above`` / ``time_above``: over samples with v > v_min.
 * ``mu_utilisation``: mean(mu) / mu* over samples with weight on wheels and v > v_min.
@@ -61,15 +69,55 @@ def chattering_index(x: Sequence[float]) -> float:
     return float(np.sqrt(np.mean(d2 * d2)))
 
 
+def rms_current_a(current: Sequence[float]) -> float:
+    i = np.asarray(current, float)
+    return float(np.sqrt(np.mean(i * i))) if i.size else math.nan
+
+
+def copper_loss_j(current: Sequence[float], r_ohm: float, dt: float) -> float:
+    i = np.asarray(current, float)
+    return float(r_ohm * np.sum(i * i) * dt)
+
+
+def corner_mask(ref: Sequence[float], period: int = 2, threshold: float = 0.1875, window: int = 20) -> np.ndarray:
+    """True at samples within `window` samples of a corner of the reference (module docstring)."""
+    r = np.asarray(ref, float)
+    n = r.size
+    corner = np.zeros(n, bool)
+    if n > 2 * period:
+        d2 = r[2 * period:] - 2 * r[period:-period] + r[:-2 * period]
+        corner[period: n - period] = np.abs(d2) > threshold      # centred on the middle sample
+    if not corner.any():
+        return corner
+    near = np.convolve(corner.astype(float), np.ones(2 * window + 1), mode="same") > 0
+    return near
+
+
+def chattering_index_excl_corners(x: Sequence[float], ref: Sequence[float], period: int = 2,
+                                  threshold: float = 0.1875, window: int = 20) -> float:
+    v = np.asarray(x, float)
+    if v.size < 3:
+        return math.nan
+    d2 = v[2:] - 2 * v[1:-1] + v[:-2]
+    keep = ~corner_mask(ref, period, threshold, window)[1:-1]
+    return float(np.sqrt(np.mean(d2[keep] ** 2))) if keep.any() else math.nan
+
+
 def tracking_metrics(t: Sequence[float], ref: Sequence[float], act: Sequence[float],
-                     cmd: Sequence[float], dt: float) -> dict:
+                     cmd: Sequence[float], dt: float, current: Sequence[float] | None = None,
+                     r_ohm: float | None = None) -> dict:
+    """The EMA bench metrics; rms_current_a and copper_loss_j of the true motor current `current` (of the
+    command when it is not given; copper loss only with the winding resistance r_ohm)."""
+    cur = cmd if current is None else current
     return {
         "rms_error_kg": rms_error_kg(ref, act),
         "max_error_kg": max_error_kg(ref, act),
         "phase_lag_ms": phase_lag_ms(ref, act, dt),
         "chattering_p_kg": chattering_index(act),
         "chattering_i_a": chattering_index(cmd),
-        "rms_current_a": float(np.sqrt(np.mean(np.square(np.asarray(cmd, float))))) if len(cmd) else math.nan,
+        "chattering_i_excl_corners_a": chattering_index_excl_corners(cmd, ref, window=int(round(0.02 / dt))),
+        "rms_current_a": rms_current_a(cur),
+        "copper_loss_j": copper_loss_j(cur, r_ohm, dt) if r_ohm is not None else math.nan,
     }
 
 

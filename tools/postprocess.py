@@ -84,30 +84,35 @@ def read_columns(path: Path, names: list[str]) -> dict[str, list[float]]:
     return cols
 
 
-def ema_bench_metrics(out: Path) -> dict:
+def ema_bench_metrics(out: Path, r_ohm: float | None = None) -> dict:
     """Pressure tracking of the EMA bench: the reference as seen on the bus (PRESSURE_CMD) against the
-    true clamp pressure (plant.csv), over the run after the settle time."""
+    true clamp pressure (plant.csv), over the run after the settle time; the effort from the true motor
+    current (plant.csv i_motor) and the winding resistance r_ohm."""
     from tools import metrics
 
     sig = read_columns(out / "signals.csv", ["t", "PRESSURE_CMD.PressureCmd", "MOTOR_CMD.CurrentCmd"])
-    truth = read_columns(out / "plant.csv", ["t", "p_brake"])
+    truth = read_columns(out / "plant.csv", ["t", "p_brake", "i_motor"])
     n = min(len(sig["t"]), len(truth["t"]))
     start = next((k for k in range(n) if truth["t"][k] >= EMA_BENCH_SETTLE_S), n)
     ref = sig["PRESSURE_CMD.PressureCmd"][start:n]
     act = truth["p_brake"][start:n]
     cmd = sig["MOTOR_CMD.CurrentCmd"][start:n]
-    pairs = [(r, a, c) for r, a, c in zip(ref, act, cmd) if r == r and c == c]
+    cur = truth["i_motor"][start:n]
+    pairs = [(r, a, c, i) for r, a, c, i in zip(ref, act, cmd, cur) if r == r and c == c]
     if len(pairs) < 3:
         return {"ema_bench": "too short for metrics: run longer than the settle time"}
-    ref, act, cmd = (list(x) for x in zip(*pairs))
+    ref, act, cmd, cur = (list(x) for x in zip(*pairs))
     dt = truth["t"][1] - truth["t"][0]
-    m = metrics.tracking_metrics(truth["t"][start:n], ref, act, cmd, dt)
+    m = metrics.tracking_metrics(truth["t"][start:n], ref, act, cmd, dt, current=cur, r_ohm=r_ohm)
     return {
         "rms_error_kg": round(m["rms_error_kg"], 4),
         "max_error_kg": round(m["max_error_kg"], 4),
         "phase_lag_ms": round(m["phase_lag_ms"], 3),
         "chattering": round(m["chattering_p_kg"], 5),
         "chattering_current_a": round(m["chattering_i_a"], 5),
+        "chattering_current_excl_corners_a": round(m["chattering_i_excl_corners_a"], 5),
+        "rms_current_a": round(m["rms_current_a"], 4),
+        **({"copper_loss_j": round(m["copper_loss_j"], 3)} if r_ohm is not None else {}),
         "metrics_window_s": [EMA_BENCH_SETTLE_S, round(truth["t"][n - 1], 3)],
     }
 
@@ -140,7 +145,9 @@ def run_metrics(cfg: RunConfig, out: Path) -> dict:
         return result
     if cfg.mode == "ema-bench":
         if "signals_rows" in result:
-            result.update(ema_bench_metrics(out))
+            from plant_sim import load_config
+
+            result.update(ema_bench_metrics(out, load_config(path=cfg.plant_config).R))
     else:
         result.update(braking_metrics(cfg, out))
     return result

@@ -39,6 +39,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "phase_lag_ms": ("ms", "lag of the actual pressure behind the command (cross-correlation peak)"),
     "chattering_p_kg": ("kg", "chattering index of the actual pressure: RMS of its 2nd difference per 1 ms tick"),
     "chattering_i_a": ("A", "chattering index of the motor current command"),
+    "chattering_i_excl_corners_a": ("A", "the same away from the reference's corners (EMA bench, tools/metrics.py)"),
+    "rms_current_a": ("A", "RMS of the true motor current (EMA bench)"),
+    "copper_loss_j": ("J", "winding heat R * integral of i^2 dt of the true motor current (EMA bench)"),
     "deadline_misses": ("-", "lockstep ticks some node did not answer in time (summary.json)"),
     "frames_rejected": ("-", "frames rejected by the nodes' rx checks, all nodes (summary.json)"),
     "bus_load_brake": ("-", "measured load of the brake bus at 1 Mbit/s (bus.log, stuffed bits)"),
@@ -174,6 +177,10 @@ def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
     m["wall_time_s"] = summary.get("wall_time_s")
     if summary.get("faults_report"):
         m.update(fault_metrics(summary["faults_report"]))
+    if cfg.mode == "ema-bench":      # the effort metrics of the bench's summary (tools/postprocess.py)
+        for key, name in (("chattering_i_excl_corners_a", "chattering_current_excl_corners_a"),
+                          ("rms_current_a", "rms_current_a"), ("copper_loss_j", "copper_loss_j")):
+            m[key] = summary.get(name)
     log = run_dir / cfg.log_name
     if log.exists() and log.suffix == ".log":
         from tools.busload import measured_load

@@ -1,7 +1,9 @@
 """`abs-hil ema-bench`: the paper's §4.1 EMA bench over CAN: a signal generator node in place of the
 ABS, the EMA controller node, and the EMA plant. summary.json holds rms_error_kg, max_error_kg,
-phase_lag_ms and chattering (RMS second difference of the true pressure, kg, per 1 ms sample), over
-the run after its first second.
+phase_lag_ms, chattering (RMS second difference of the true pressure, kg, per 1 ms sample),
+chattering_current_a (the same of the current command, A), chattering_current_excl_corners_a (the same
+away from the reference's corners), rms_current_a and copper_loss_j (of the true motor current), over
+the run after its first second (definitions: tools/metrics.py).
 
 Several controllers at once (`--ema pid,pftsmc`) run one after the other into OUT/<controller>/ and
 print their metrics side by side."""
@@ -15,7 +17,8 @@ from tools.cli import busopts
 from tools.errors import UserError
 from tools.scenario import EMA_VARIANTS, SIGNALS, RunConfig
 
-METRICS = ("rms_error_kg", "max_error_kg", "phase_lag_ms", "chattering", "chattering_current_a")
+METRICS = ("rms_error_kg", "max_error_kg", "phase_lag_ms", "chattering", "chattering_current_a",
+           "chattering_current_excl_corners_a", "rms_current_a", "copper_loss_j")
 
 
 def add_subparser(subparsers) -> None:
