@@ -47,11 +47,11 @@ def test_direct_pressure_mode_short():
     assert len(r.trace["t"]) == 2001 and max(r.trace["p_cmd"]) > 0
 
 
-@pytest.mark.parametrize("variant", ["pid", "pftsmc", "pftsmc-fuzzy"])
+@pytest.mark.parametrize("variant", ["pid", "pid-discrete", "pftsmc", "pftsmc-fuzzy"])
 def test_ema_bench_tracks_sine(variant):
     r = ema_bench("sine", 2, 70, 150, variant, duration=2.0)
     assert r.metrics["rms_error_kg"] < 10.0
-    assert 0 < r.metrics["phase_lag_ms"] < 50
+    assert -1.5 < r.metrics["phase_lag_ms"] < 50      # may lead the 2 ms staircase by up to half its period
 
 
 def test_metrics_definitions():

@@ -1,14 +1,20 @@
-"""EMA controller: singularity handling at z2 -> 0, fuzzy corrector, faults, and a closed loop on a simple
-EMA model (Eq 21 with an ideal current loop; independent of plant_sim)."""
+"""EMA controller: singularity handling at z2 -> 0, the reference differentiator, the fuzzy corrector
+(Eq 29-30), the discrete PID, faults, and a closed loop on a simple EMA model (Eq 21 with an ideal current
+loop; independent of plant_sim)."""
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from design_models.ema import fuzzy_infer
 from firmware import signal_formats as sf
-from firmware.ema import make_ema
-from firmware.ema.fuzzy import RULES, B, M, S
+from firmware.calibration import CalibrationError
+from firmware.ema import make_ema, tracking_gains
+from firmware.ema.fuzzy import RULES, B, M, S, parse_rules, rules_text
 from tools.closedloop import decode, encode, load_calibration
+
+PAPER_CAL = Path(__file__).resolve().parents[1] / "calibration" / "ema-paper.toml"
 
 G_KG = 5e6 * 0.003 / (2 * math.pi * 21 * 9.8)     # kg per motor rad
 
@@ -67,8 +73,9 @@ def test_singular_term_floor_matches_design_bound():
     assert abs(ctl._geps16 / 65536 - eps ** (-0.4)) < 1e-3 * eps ** (-0.4)
 
 
-def test_fuzzy_table_matches_float_inference():
-    cal = load_calibration("ema")
+@pytest.mark.parametrize("path", [None, PAPER_CAL], ids=["default", "paper"])
+def test_fuzzy_table_matches_float_inference(path):
+    cal = load_calibration("ema", path)
     ctl = make_ema(cal)
     f = cal["fuzzy"]
     for i_dz in range(5):
@@ -83,11 +90,42 @@ def test_fuzzy_rules_follow_table1():
     ctl = ctl_for()
     t = ctl.fuzzy_table_q16
     assert RULES[2][2] == (M, B) and RULES[0][0] == (B, B) and RULES[0][4] == (B, S)
+    assert rules_text(RULES)[0] == "BB SM MB SM BS" and rules_text(RULES)[2] == "BM SM MB SM BM"
+    assert ctl.fuzzy_rules == RULES                      # no rules in the calibration: Table 1 as published
     assert abs(t[2][2][0]) < 0.1 * 65536 and t[2][2][1] > 0.5 * 65536
     assert t[0][0][0] > 0.5 * 65536 and t[0][0][1] > 0.5 * 65536
     assert t[0][4][1] < -0.5 * 65536
-    # Eq 30 keeps k2, tau1 >= 0
-    assert all(k >= 0 and tau >= 0 for row in ctl._fuzzy for k, tau in row)
+
+
+@pytest.mark.parametrize("path", [None, PAPER_CAL], ids=["default", "paper"])
+def test_fuzzy_increments_satisfy_eq30(path):
+    """Eq 30: k2 = k2* + Delta k2 and tau1 = tau1* + Delta tau1 with Delta >= rho > 0: the output universe
+    {-1 (S), 0 (M), 1 (B)} maps onto [rho, Delta_max], so every cell raises both gains by at least rho."""
+    cal = load_calibration("ema", path)
+    ctl = make_ema(cal)
+    f, s = cal["fuzzy"], cal["pftsmc"]
+    lo_k, hi_k = s["k2"] + f["dk2_min"], s["k2"] + f["dk2_max"]
+    lo_t, hi_t = s["tau1"] + f["dtau1_min"], s["tau1"] + f["dtau1_max"]
+    for row, crow in zip(ctl._fuzzy, ctl.fuzzy_table_q16):
+        for (k2, tau1), (uk, ut) in zip(row, crow):
+            assert lo_k - 1e-4 <= k2 / 65536 <= hi_k + 1e-4 and lo_t - 1e-4 <= tau1 / 65536 <= hi_t + 1e-4
+            # linear in the centroid: S -> rho, B -> Delta_max
+            assert abs(k2 / 65536 - (lo_k + (uk / 65536 + 1) / 2 * (hi_k - lo_k))) < 1e-3
+            assert abs(tau1 / 65536 - (lo_t + (ut / 65536 + 1) / 2 * (hi_t - lo_t))) < 1e-3
+    assert f["dk2_min"] > 0 and f["dtau1_min"] > 0
+
+
+def test_fuzzy_rules_from_calibration_change_the_table_and_bad_ones_are_refused():
+    swapped = [" ".join(c[0] + {"S": "B", "B": "S", "M": "M"}[c[1]] for c in r.split()) for r in rules_text(RULES)]
+    ctl = ctl_for(fuzzy={"rules": swapped})
+    assert rules_text(ctl.fuzzy_rules) == swapped
+    t0, t1 = ctl_for().fuzzy_table_q16, ctl.fuzzy_table_q16
+    assert t1[2][2][1] < -0.5 * 65536 < 0.5 * 65536 < t0[2][2][1]       # ZE/ZE: tau label B -> S
+    assert [c[0] for r in t1 for c in r] == [c[0] for r in t0 for c in r]  # k2 labels kept
+    for bad in (["BB"] * 5, swapped[:4], [r.replace("B", "X") for r in swapped]):
+        with pytest.raises(CalibrationError, match="fuzzy.rules"):
+            ctl_for(fuzzy={"rules": bad})
+    assert parse_rules(None) == RULES
 
 
 def test_command_timeout_ramps_reference_to_zero():
@@ -125,7 +163,7 @@ def test_over_pressure_flag_and_command_clamp():
 OC_N = 20               # limits.over_current_ms = 20 ms at 1 ms
 
 
-@pytest.mark.parametrize("variant", ["pftsmc-fuzzy", "pftsmc", "pid"])
+@pytest.mark.parametrize("variant", ["pftsmc-fuzzy", "pftsmc", "pid", "pid-discrete"])
 @pytest.mark.parametrize("cur", [13.0, -13.0])
 def test_persistent_over_current_disables_drive_and_latches(variant, cur):
     ctl = ctl_for(variant)
@@ -209,21 +247,49 @@ class SimpleEma:
             self.th += self.w * h
 
 
-@pytest.mark.parametrize("variant", ["pftsmc-fuzzy", "pftsmc", "pid"])
-def test_step_response_on_simple_model(variant):
-    ctl = ctl_for(variant)
+def step_response(ctl, n=1500):
     s = ctl.init()
     plant = SimpleEma()
-    ps = []
+    ps, cmds = [], []
     i = 0.0
-    for k in range(1500):
+    for k in range(n):
         ref = 0.0 if k < 100 else 100.0
         s, out = ctl.step(s, inp(ref, plant.p, w=plant.w))
         plant.step(1e-3, i)
         i = amps(out)                 # one sample of delay, as on the bus
         ps.append(plant.p)
+        cmds.append(i)
+    return ps, cmds
+
+
+@pytest.mark.parametrize("variant", ["pftsmc-fuzzy", "pftsmc", "pid-discrete"])
+@pytest.mark.parametrize("path", [None, PAPER_CAL], ids=["default", "paper"])
+def test_step_response_on_simple_model(variant, path):
+    if variant == "pid-discrete" and path is not None:
+        pytest.skip("the paper's gains relay (test_paper_pid_gains_relay_at_1ms)")
+    ctl = make_ema(load_calibration("ema", path, overrides={"variant": variant}))
+    ps, cmds = step_response(ctl)
     assert abs(ps[-1] - 100.0) < 1.0
     assert max(ps) < 130.0
+    tail = np.array(cmds[-300:])
+    assert np.abs(np.diff(tail)).max() < 1.0              # settled: no current limit cycle
+
+
+@pytest.mark.parametrize("variant", ["pid", "pid-discrete"])
+def test_paper_pid_gains_relay_at_1ms(variant):
+    """Eq 38's D gain as published: Kd G k_T / J * dt = 0.5 * 11.6 * 0.3 / 2e-4 * 1e-3 = 8.7 > 2, so the
+    velocity loop it closes is unstable in discrete time at 1 ms: the command bangs between the current
+    limits (with or without the practitioner's D filter); the tuned discrete PID settles."""
+    cal = load_calibration("ema", PAPER_CAL, overrides={"variant": variant})
+    e = cal["ema"]
+    g = e["disc_stiffness_npm"] * e["screw_lead_m"] / (2 * math.pi * e["gear_ratio"] * e["g_mps2"])
+    loop = cal["pid"]["kd_rise"] * g * e["torque_constant_nm_per_a"] / e["motor_inertia_kgm2"] * cal["period_us"] * 1e-6
+    assert 8.5 < loop < 9.0
+    _, cmds = step_response(make_ema(cal))
+    tail = np.array(cmds[-300:])
+    assert np.mean(np.abs(tail) > 9.9) > 0.3 and np.abs(np.diff(tail)).max() > 15.0
+    _, tuned = step_response(ctl_for("pid-discrete"))
+    assert np.abs(np.diff(tuned[-300:])).max() < 1.0
 
 
 def test_over_current_trip_is_retried_so_a_held_pedal_never_loses_braking_for_good():
@@ -256,3 +322,108 @@ def test_no_command_yet_at_power_up_is_not_a_timeout_for_500_ms():
     s, out = ctl.step(s, inp(50.0, 0.0, cur=0.0))             # a command arrived: power-up is over
     s, out = ctl.step(s, inp(50.0, 0.0, cur=0.0, valid_cmd=False))
     assert out["EMA_STATUS"]["FltCmdTimeout"] == 1
+
+
+# ----------------------------------------------------------------------------- reference differentiator
+@pytest.mark.parametrize("order", [3, 4])
+def test_tracking_gains_place_every_pole_at_exp_minus_wo_dt(order):
+    """The closed-form gains make the observer's error dynamics (I - L C) A have the characteristic
+    polynomial (z - exp(-wo dt))^order."""
+    wo, dt = 200.0, 1e-3
+    g = np.array(tracking_gains(order, wo, dt)[:order])
+    a = np.array([[1.0 / math.factorial(j - i) if j >= i else 0.0 for j in range(order)] for i in range(order)])
+    c = np.zeros((1, order))
+    c[0, 0] = 1.0
+    m = (np.eye(order) - np.outer(g, c)) @ a
+    assert np.allclose(np.poly(m), np.poly([math.exp(-wo * dt)] * order), atol=1e-12)
+
+
+def derivatives(ctl, ref, n, frame=2):
+    """The controller's differentiator on ref(t) sent as PressureCmd every `frame` ms (held between)."""
+    s = ctl.init()
+    prev = None
+    out = []
+    for k in range(n):
+        if k % frame == 0:
+            raw = encode(ref(k * 1e-3), sf.PRESSURE_CMD_PRESSURE_CMD)
+        p16 = raw << 12
+        prev = p16 if prev is None else prev
+        _, v, a = ctl._diff(s, (p16 + prev) >> 1)
+        prev = p16
+        out.append((v / 4096, a / 256))
+    return np.array(out)
+
+
+def test_differentiator_is_exact_on_ramps_and_parabolas():
+    """An observer of an integrator chain has no lag on the polynomials it models: a ramp's slope and a
+    parabola's curvature come out exact (up to the reference's 1/16 kg quantisation)."""
+    ctl = ctl_for("pftsmc")
+    d = derivatives(ctl, lambda t: 50.0 + 200.0 * t, 1000)
+    assert abs(d[300:, 0].mean() - 200.0) < 0.05 and abs(d[300:, 0] - 200.0).max() < 15.0
+    assert abs(d[300:, 1].mean()) < 50.0
+    d = derivatives(ctl, lambda t: 20.0 + 500.0 * t * t, 1000)
+    t = np.arange(1000) * 1e-3
+    err = d[300:, 0] - 1000.0 * t[300:]
+    assert abs(err.mean()) < 0.1 and abs(err).max() < 20.0       # p*' = 1000 t: < 0.1 ms of lag
+    assert abs(d[300:, 1].mean() - 1000.0) < 10.0
+
+
+def fit_sine(x, t, f):
+    X = np.vstack([np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t), np.ones_like(t)]).T
+    c, *_ = np.linalg.lstsq(X, x, rcond=None)
+    return math.hypot(c[0], c[1]), math.atan2(c[1], c[0])
+
+
+@pytest.mark.parametrize("kind, v_lag_ms, a_lag_ms", [("tracking", (-0.3, 0.2), (-0.5, 1.0)),
+                                                      ("filter", (7.5, 8.5), (8.0, 9.0))])
+def test_differentiator_lag_on_the_bench_sine(kind, v_lag_ms, a_lag_ms):
+    """2 Hz 70-150 kg sine in 2 ms frames (docs/firmware.md): the tracking differentiator's p*' has no
+    measurable lag and < 0.5 % gain error, its p*'' < 1 ms of lag; the (s + wn)^3 filter lags ~8 ms."""
+    ctl = ctl_for("pftsmc", differentiator={"kind": kind})
+    f = 2.0
+    d = derivatives(ctl, lambda t: 110.0 + 40.0 * math.sin(2 * math.pi * f * t), 3000)
+    t = np.arange(3000)[1000:] * 1e-3
+    w = 2 * math.pi * f
+    for col, ideal_amp, ph0, (lo, hi), gain_tol in ((0, 40 * w, math.pi / 2, v_lag_ms, 0.005),
+                                                   (1, 40 * w * w, math.pi, a_lag_ms, 0.03)):
+        amp, ph = fit_sine(d[1000:, col], t, f)
+        lag = ((ph0 - ph + math.pi) % (2 * math.pi) - math.pi) / w * 1e3
+        assert lo < lag < hi
+        if kind == "tracking":
+            assert abs(amp / ideal_amp - 1) < gain_tol
+
+
+# ----------------------------------------------------------------------------- discrete PID
+def test_discrete_pid_has_no_derivative_kick_with_d_on_measurement():
+    """A 1 kg step of p* with the pressure held: with c = 0 (D on the measured rate only) the command is
+    P + I of the reconstructed reference's error; with c = 1 the reference rate adds a kick."""
+    def first_ms(c):
+        ctl = ctl_for("pid-discrete", pid_discrete={"kd_ref_weight": c})
+        s = settled(ctl, 50.0)
+        cmds = []
+        for _ in range(20):
+            s, out = ctl.step(s, inp(51.0, 50.0))
+            e = (s.pr_hat - (50 << 16)) / 65536
+            cmds.append((amps(out), ctl._pid[0][0] / 65536 * e + s.integ / 2**24))
+        return cmds
+    no_kick = first_ms(0.0)
+    for cmd, p_plus_i in no_kick:
+        assert abs(cmd - p_plus_i) < 0.01
+    kick = first_ms(1.0)
+    assert max(k[0] - n[0] for k, n in zip(kick[:3], no_kick[:3])) > 2.0
+
+
+def test_discrete_pid_integrator_does_not_wind_up_in_saturation():
+    """2 s at the current limit (pressure held 150 kg below p*): the discrete PID's integrator may not
+    integrate the output beyond the limit and stays where it was; the paper's PID, clamped only at the
+    current limit, winds up to it (10 A to unwind once p* comes back)."""
+    def integ_after_saturation(variant):
+        ctl = ctl_for(variant)
+        s = settled(ctl, 50.0)
+        s.integ = 0                  # (settled() integrated the differentiator's start transient open loop)
+        for _ in range(2000):
+            s, out = ctl.step(s, inp(200.0, 50.0))
+            assert amps(out) == 10.0
+        return s.integ / 2**24
+    assert integ_after_saturation("pid-discrete") == 0.0
+    assert integ_after_saturation("pid") == 10.0

@@ -107,11 +107,14 @@ def test_abs_state_and_outputs_are_int(variant, runway, seq):
         assert 0 <= out["PRESSURE_CMD"]["PressureCmd"] <= 65535
 
 
+EMA_CALS = (None, FW.parent / "calibration" / "ema-paper.toml")
+
+
 @settings(max_examples=150, deadline=None)
-@given(st.sampled_from(EMA_VARIANTS),
+@given(st.sampled_from(EMA_VARIANTS), st.sampled_from(EMA_CALS), st.sampled_from(["tracking", "filter"]),
        st.lists(st.tuples(u16, s16, s16, u16, st.booleans(), st.booleans()), min_size=1, max_size=40))
-def test_ema_state_and_outputs_are_int(variant, seq):
-    ctl = make_ema(load_calibration("ema", overrides={"variant": variant}))
+def test_ema_state_and_outputs_are_int(variant, cal_path, diff, seq):
+    ctl = make_ema(load_calibration("ema", cal_path, overrides={"variant": variant, "differentiator": {"kind": diff}}))
     s = ctl.init()
     for pc, cur, w, ps, v_pc, v_fb in seq:
         inp = {"PRESSURE_CMD": {"PressureCmd": pc}, "MOTOR_FB": {"MotorCurrent": cur, "MotorSpeed": w, "PressureSensor": ps},

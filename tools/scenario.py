@@ -9,7 +9,7 @@ from tools.canbus import LOCAL_INTERFACE, BusSpec
 from tools.errors import UserError
 
 ABS_VARIANTS = ("blf", "pid")
-EMA_VARIANTS = ("pftsmc-fuzzy", "pftsmc", "pid")
+EMA_VARIANTS = ("pftsmc-fuzzy", "pftsmc", "pid", "pid-discrete")
 SIGNALS = ("sine", "triangle", "step")
 
 
