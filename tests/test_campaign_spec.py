@@ -230,3 +230,19 @@ def test_fault_campaign_is_a_campaign_with_frames_lost_checked_everywhere():
     for sc in camp.scenarios:
         assert sc.values["faults"] and not sc.values["mil"], sc.id
         assert "frames_lost == 0" in sc.values["criteria"], sc.id
+
+
+def test_ema_calibration_base_selects_the_paper_gains_and_sweeps():
+    """ema_calibration = { base = "paper" } starts from calibration/ema-paper.toml; the base sweeps like any
+    dotted calibration key, overrides still apply on top, and an unknown base is refused naming the choices."""
+    from tools.campaign.spec import ema_calibration
+    camp = parse_campaign({"sweep": [{"id": "cal", "grid": {"ema_calibration.base": ["default", "paper"]}}],
+                           "defaults": {"mode": "ema-bench", "ema": "pftsmc"}})
+    k2 = {sc.id: ema_calibration(sc.values)["pftsmc"]["k2"] for sc in camp.scenarios}
+    assert sorted(k2.values()) == [10.0, 200.0]
+    over = parse_campaign({"scenario": [{"id": "x", "mode": "ema-bench", "ema": "pftsmc",
+                                         "ema_calibration": {"base": "paper", "pftsmc": {"k2": 50.0}}}]})
+    cal = ema_calibration(over.scenarios[0].values)
+    assert cal["pftsmc"]["k2"] == 50.0 and cal["pftsmc"]["tau1"] == 6.0 and "base" not in cal
+    with pytest.raises(CampaignError, match="'default', 'paper'"):
+        parse_campaign({"scenario": [{"id": "x", "mode": "ema-bench", "ema_calibration": {"base": "tuned"}}]})

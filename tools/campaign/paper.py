@@ -3,7 +3,10 @@
     run_paper(out="runs/paper", workers=2)     -> OUT/fig8.png ... fig11.png, OUT/table.md, campaign reports
 
 Fig 8: EMA bench, 2 Hz sine 70-150 kg, PID vs proposed (PFTSMC + fuzzy). Fig 9: EMA bench, 2 Hz triangle
-20-100 kg, PFTSMC without / with the fuzzy corrector. Fig 10: dry runway from 72 m/s, PID vs proposed (BLF)
+20-100 kg, PFTSMC without / with the fuzzy corrector. Both EMA figures' claims rest on the paper's own
+gains, so each EMA run is made twice: with the default calibration (calibration/ema.toml, tuned for this
+plant; the figures show these) and with the paper's published gains (calibration/ema-paper.toml, ids
+ending in -paper-gains); Fig 8 also has the practitioner's discrete PID (pid-discrete). Fig 10: dry runway from 72 m/s, PID vs proposed (BLF)
 ABS, panels a-f (speeds, slip, mu). Fig 11: the same on the icy runway.
 """
 from __future__ import annotations
@@ -29,12 +32,17 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
     ema_dur = QUICK["ema_duration"] if quick else EMA_DURATION_S
     abs_extra = {"speed": QUICK["abs_speed"], "duration": QUICK["abs_duration"]} if quick else {"speed": 72.0}
     sc = []
-    for variant, label in (("pid", "pid"), ("pftsmc-fuzzy", "proposed")):
-        sc.append({"id": f"fig8/{label}", "mode": "ema-bench", "signal": "sine", "freq": 2.0, "low": 70.0,
-                   "high": 150.0, "ema": variant, "duration": ema_dur})
+    fig8 = {"mode": "ema-bench", "signal": "sine", "freq": 2.0, "low": 70.0, "high": 150.0, "duration": ema_dur}
+    fig9 = {"mode": "ema-bench", "signal": "triangle", "freq": 2.0, "low": 20.0, "high": 100.0, "duration": ema_dur}
+    paper_gains = {"ema_calibration": {"base": "paper"}}
+    # Eq 38's gains are the same in both calibrations: one "pid" run
+    for variant, label in (("pid", "pid"), ("pid-discrete", "pid-discrete"), ("pftsmc-fuzzy", "proposed")):
+        sc.append({"id": f"fig8/{label}", **fig8, "ema": variant})
+    for variant, label in (("pid-discrete", "pid-discrete"), ("pftsmc-fuzzy", "proposed")):
+        sc.append({"id": f"fig8/{label}-paper-gains", **fig8, "ema": variant, **paper_gains})
     for variant, label in (("pftsmc", "no-fuzzy"), ("pftsmc-fuzzy", "fuzzy")):
-        sc.append({"id": f"fig9/{label}", "mode": "ema-bench", "signal": "triangle", "freq": 2.0, "low": 20.0,
-                   "high": 100.0, "ema": variant, "duration": ema_dur})
+        sc.append({"id": f"fig9/{label}", **fig9, "ema": variant})
+        sc.append({"id": f"fig9/{label}-paper-gains", **fig9, "ema": variant, **paper_gains})
     for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
         for variant, label in (("pid", "pid"), ("blf", "proposed")):
             s = {"id": f"{fig}/{label}", "mode": "run", "runway": runway, "abs": variant, "ema": "pftsmc-fuzzy",
@@ -216,23 +224,45 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
             + (" **Quick mode: short runs, not the paper's conditions.**" if quick else ""), "",
             "The paper gives no numeric results for Figs 8–11, only the test conditions and qualitative claims;"
             " the 'reproduced?' column checks each claim on our metrics (definitions: docs/campaigns.md).", ""]
+    ema_rows = (("pressure_rms_error_kg", "pressure RMS error, kg"), ("pressure_max_error_kg", "pressure max error, kg"),
+                ("phase_lag_ms", "phase lag, ms"), ("chattering_p_kg", "chattering index (pressure), kg"),
+                ("chattering_i_a", "chattering index (current command), A"),
+                ("chattering_i_excl_corners_a", "the same away from the reference's corners, A"),
+                ("rms_current_a", "RMS motor current, A"), ("copper_loss_j", "copper loss, J"))
+    cols8 = (("fig8/pid", "PID, Eq 38 gains"), ("fig8/pid-discrete", "discrete PID, tuned"),
+             ("fig8/proposed", "proposed, tuned"), ("fig8/pid-discrete-paper-gains", "discrete PID, Eq 38 gains"),
+             ("fig8/proposed-paper-gains", "proposed, paper gains"))
     rows += ["## Fig 8: EMA, 2 Hz sine 70–150 kg, PID vs proposed", "",
-             "| metric | PID | proposed | paper says | reproduced? |", "|---|---|---|---|---|"]
-    for k, label, claim in (("pressure_rms_error_kg", "pressure RMS error, kg", "proposed: better tracking accuracy"),
-                            ("pressure_max_error_kg", "pressure max error, kg", "proposed: smaller tracking error"),
-                            ("phase_lag_ms", "phase lag, ms", "proposed: smaller phase delay"),
-                            ("chattering_p_kg", "chattering index (pressure), kg", "–")):
-        a, b = g("fig8/pid", k), g("fig8/proposed", k)
-        rows.append(f"| {label} | {_f(a)} | {_f(b)} | {claim} | {_cmp(a, b) if claim != '–' else ''} |")
+             "Tuned: calibration/ema.toml; paper gains: calibration/ema-paper.toml (the PID of Eq 38 has the "
+             "paper's gains in both). Definitions: tools/metrics.py, docs/firmware.md.", "",
+             "| metric | " + " | ".join(c for _, c in cols8) + " |", "|---" * (len(cols8) + 1) + "|"]
+    for k, label in ema_rows:
+        rows.append(f"| {label} | " + " | ".join(_f(g(sid, k)) for sid, _ in cols8) + " |")
+    rows += ["", "| paper says | comparison | reproduced? |", "|---|---|---|"]
+    for k, claim in (("pressure_rms_error_kg", "proposed: better tracking accuracy"),
+                     ("pressure_max_error_kg", "proposed: smaller tracking error"),
+                     ("phase_lag_ms", "proposed: smaller phase delay")):
+        for pid, pro, what in (("fig8/pid", "fig8/proposed-paper-gains", "paper gains: proposed vs PID"),
+                               ("fig8/pid", "fig8/proposed", "tuned proposed vs PID (Eq 38)"),
+                               ("fig8/pid-discrete", "fig8/proposed", "tuned: proposed vs discrete PID")):
+            a, b = g(pid, k), g(pro, k)
+            if k == "phase_lag_ms" and a is not None and b is not None:
+                a, b = abs(a), abs(b)
+            rows.append(f"| {claim} ({k}) | {what} | {_cmp(a, b)} |")
+    cols9 = (("fig9/no-fuzzy", "without fuzzy, tuned"), ("fig9/fuzzy", "with fuzzy, tuned"),
+             ("fig9/no-fuzzy-paper-gains", "without fuzzy, paper gains"), ("fig9/fuzzy-paper-gains", "with fuzzy, paper gains"))
     rows += ["", "## Fig 9: EMA (PFTSMC), 2 Hz triangle 20–100 kg, without vs with fuzzy corrector", "",
-             "| metric | without fuzzy | with fuzzy | paper says | reproduced? |", "|---|---|---|---|---|"]
-    for k, label, claim in (("chattering_p_kg", "chattering index (pressure), kg", "fuzzy reduces chattering"),
-                            ("chattering_i_a", "chattering index (current command), A", "fuzzy reduces chattering"),
-                            ("pressure_rms_error_kg", "pressure RMS error, kg", "fuzzy reduces tracking error"),
-                            ("pressure_max_error_kg", "pressure max error, kg", "fuzzy reduces tracking error"),
-                            ("phase_lag_ms", "phase lag, ms", "–")):
-        a, b = g("fig9/no-fuzzy", k), g("fig9/fuzzy", k)
-        rows.append(f"| {label} | {_f(a)} | {_f(b)} | {claim} | {_cmp(a, b) if claim != '–' else ''} |")
+             "| metric | " + " | ".join(c for _, c in cols9) + " |", "|---" * (len(cols9) + 1) + "|"]
+    for k, label in ema_rows:
+        rows.append(f"| {label} | " + " | ".join(_f(g(sid, k)) for sid, _ in cols9) + " |")
+    rows += ["", "| paper says | comparison | reproduced? |", "|---|---|---|"]
+    for k, claim in (("chattering_p_kg", "fuzzy reduces chattering"), ("chattering_i_a", "fuzzy reduces chattering"),
+                     ("chattering_i_excl_corners_a", "fuzzy reduces chattering"),
+                     ("pressure_rms_error_kg", "fuzzy reduces tracking error"),
+                     ("pressure_max_error_kg", "fuzzy reduces tracking error")):
+        for suffix, what in (("-paper-gains", "paper gains"), ("", "tuned")):
+            a, b = g(f"fig9/no-fuzzy{suffix}", k), g(f"fig9/fuzzy{suffix}", k)
+            rows.append(f"| {claim} ({k}) | {what} | {_cmp(a, b)} |")
     for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
         pv = PAPER[runway]
         pid, pro = f"{fig}/pid", f"{fig}/proposed"

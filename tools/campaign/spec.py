@@ -58,7 +58,8 @@ FIELDS: dict[str, tuple[tuple, str]] = {
     "tick_timeout": (NUM, "lockstep: seconds to wait for replies before a missed deadline, > 0"),
     "plant": ((dict,), "plant parameter overrides (plant_sim keys, e.g. m = 700)"),
     "abs_calibration": ((dict,), "overrides of calibration/abs.toml (nested tables)"),
-    "ema_calibration": ((dict,), "overrides of calibration/ema.toml (nested tables)"),
+    "ema_calibration": ((dict,), "overrides of calibration/ema.toml (nested tables); base = \"paper\" starts "
+                                 "from calibration/ema-paper.toml (the paper's gains) instead"),
     "criteria": ((list,), "a list of expressions over metrics, e.g. [\"max_slip < lambda_max\"]"),
     "seed": ((int,), "an integer seed (Monte-Carlo dispersions; the plant's noise when the runtime takes it)"),
     "seeds": ((list,), "a list of integer seeds: the scenario once per seed"),
@@ -523,10 +524,17 @@ def abs_calibration(values: Mapping) -> dict:
     return _deep_merge(cal, values.get("abs_calibration", {}))
 
 
+EMA_CALIBRATIONS = {"default": "ema", "paper": "ema-paper"}     # ema_calibration.base -> calibration/<file>.toml
+
+
 def ema_calibration(values: Mapping) -> dict:
-    cal = _base_calibration("ema")
+    over = dict(values.get("ema_calibration", {}))
+    base = over.pop("base", "default")
+    if base not in EMA_CALIBRATIONS:
+        raise CampaignError(f"ema_calibration.base = {base!r}: use one of {', '.join(map(repr, EMA_CALIBRATIONS))}")
+    cal = _base_calibration(EMA_CALIBRATIONS[base])
     cal["variant"] = values["ema"]
-    return _deep_merge(cal, values.get("ema_calibration", {}))
+    return _deep_merge(cal, over)
 
 
 def constants(values: Mapping) -> dict:
