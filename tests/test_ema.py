@@ -414,16 +414,16 @@ def test_discrete_pid_has_no_derivative_kick_with_d_on_measurement():
 
 
 def test_discrete_pid_integrator_does_not_wind_up_in_saturation():
-    """2 s at the current limit (pressure held 150 kg below p*): the discrete PID's integrator may not
-    integrate the output beyond the limit and stays where it was; the paper's PID, clamped only at the
-    current limit, winds up to it (10 A to unwind once p* comes back)."""
-    def integ_after_saturation(variant):
-        ctl = ctl_for(variant)
+    """2 s at the current limit (pressure held 150 kg below p*; D on measurement only, so that the
+    differentiator's response to the step does not kick the command out of saturation): the discrete
+    PID's integrator may not integrate the output beyond the limit and stays at 0; the paper's PID,
+    clamped only at the current limit, winds up to it (10 A to unwind once p* comes back)."""
+    def integ_after_saturation(ctl):
         s = settled(ctl, 50.0)
         s.integ = 0                  # (settled() integrated the differentiator's start transient open loop)
         for _ in range(2000):
             s, out = ctl.step(s, inp(200.0, 50.0))
             assert amps(out) == 10.0
         return s.integ / 2**24
-    assert integ_after_saturation("pid-discrete") == 0.0
-    assert integ_after_saturation("pid") == 10.0
+    assert integ_after_saturation(ctl_for("pid-discrete", pid_discrete={"kd_ref_weight": 0.0})) == 0.0
+    assert integ_after_saturation(ctl_for("pid")) == 10.0

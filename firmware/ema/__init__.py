@@ -9,7 +9,7 @@ published (`pid`), or the same PID discretised the way a practitioner would (`pi
 Controller math is in the paper's pressure unit kg. Q formats (docs/firmware.md): pressure and z2 Q16 [kg];
 rates p*', z2', s2 Q12 [kg/s]; accelerations p*'' and the bracket of Eq 27 Q8 [kg/s^2]; torque Q16 [N m];
 current Q10 [A] (the bus format). The tracking differentiator keeps its states per tick (kg/tick^k).
-All int32, int64 products.
+Values int32; products and the accumulators (s2, the bracket, the differentiator's Q40 work) int64.
 """
 from __future__ import annotations
 

@@ -55,7 +55,8 @@ def run(args) -> int:
         code = max(code, busopts.execute(cfg, copy.copy(args)))
         results[variant] = json.loads((out / "summary.json").read_text())
     print(f"{args.signal} {args.freq:g} Hz {args.low:g}-{args.high:g} kg, metrics after the first second:")
-    print(f"  {'metric':<22}" + "".join(f"{v:>15}" for v in variants))
+    width = max(len(k) for k in METRICS) + 1
+    print(f"  {'metric':<{width}}" + "".join(f"{v:>15}" for v in variants))
     for key in METRICS:
-        print(f"  {key:<22}" + "".join(f"{results[v].get(key, float('nan')):>15.4g}" for v in variants))
+        print(f"  {key:<{width}}" + "".join(f"{results[v].get(key, float('nan')):>15.4g}" for v in variants))
     return code
