@@ -156,15 +156,17 @@ def reference_signal(signal: str, freq: float, low: float, high: float) -> Calla
 
 def ema_bench(signal: str = "sine", freq: float = 2.0, low: float = 70.0, high: float = 150.0,
               ema_variant: str = "pid", duration: float = 5.0, ema_overrides: Mapping | None = None,
-              plant_overrides: Mapping | None = None, settle: float = EMA_BENCH_SETTLE_S) -> Result:
+              plant_overrides: Mapping | None = None, settle: float = EMA_BENCH_SETTLE_S,
+              ema_calibration: str | Path | None = None) -> Result:
     """The paper's §4.1 bench as `abs-hil ema-bench --mil` runs it (signal generator node, EMA node, the plant
-    in bench mode); metrics are the CLI's (tools/runmetrics.py), after the first `settle` seconds."""
+    in bench mode); metrics are the CLI's (tools/runmetrics.py), after the first `settle` seconds.
+    `ema_calibration`: a calibration file (default calibration/ema.toml) the overrides apply to."""
     from tools.nodes.build import InProcess
     from tools.scenario import RunConfig
 
     cfg = RunConfig(out=tempfile.gettempdir(), mode="ema-bench", duration=duration, ema_variant=ema_variant,
                     signal=signal, freq=freq, low=low, high=high)
-    ema_cal = load_calibration("ema", overrides={"variant": ema_variant, **(ema_overrides or {})})
+    ema_cal = load_calibration("ema", ema_calibration, overrides={"variant": ema_variant, **(ema_overrides or {})})
     tr: dict[str, list] = {c: [] for c in ("t", "p_ref", "p", "p_sensor", "i_cmd", "i", "omega_m", "k2", "tau1")}
 
     def probe(tick: int, plant, controllers) -> None:
@@ -184,4 +186,9 @@ def ema_bench(signal: str = "sine", freq: float = 2.0, low: float = 70.0, high: 
     plant, controllers = _run(cfg, inproc, probe)
     info = {"signal": signal, "freq": freq, "low": low, "high": high, "ema_variant": ema_variant,
             "duration": duration, "settle": settle, "ema_overflows": getattr(controllers[-1].state, "ovf", 0)}
-    return Result(tr, plant.recorder.results(0.001)["metrics"], info)
+    m = dict(plant.recorder.results(0.001)["metrics"])
+    for name, key in (("chattering_p_kg", "chattering"), ("chattering_i_a", "chattering_current_a"),
+                      ("chattering_i_excl_corners_a", "chattering_current_excl_corners_a")):
+        if key in m:                 # also under tools.metrics.tracking_metrics' names
+            m[name] = m[key]
+    return Result(tr, m, info)

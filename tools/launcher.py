@@ -307,7 +307,9 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
     if plant.get("bus_load"):
         summary["bus_load"] = plant["bus_load"]
     if cfg.mode == "ema-bench":
-        summary.update(metrics)
+        from tools.runmetrics import rounded
+
+        summary.update(rounded(metrics))
     else:
         summary["metrics"] = metrics
         summary.update(ideal_stop(cfg))

@@ -98,10 +98,12 @@ class BrakingMetrics:
 
 
 class BenchMetrics:
-    """Pressure tracking of the EMA bench after the settle time (paper §4.1)."""
+    """Pressure tracking of the EMA bench after the settle time (paper §4.1), and its effort (the true motor
+    current; copper loss with the winding resistance `r_ohm`)."""
 
-    def __init__(self, settle_s: float = EMA_SETTLE_S) -> None:
+    def __init__(self, settle_s: float = EMA_SETTLE_S, r_ohm: float | None = None) -> None:
         self.settle_s = settle_s
+        self.r_ohm = r_ohm
         self.ref, self.act, self.cmd, self.current = array("d"), array("d"), array("d"), array("d")
         self.t_first: float | None = None
         self.t_last: float | None = None
@@ -121,12 +123,12 @@ class BenchMetrics:
     def result(self, dt: float) -> dict:
         if len(self.ref) < 3:
             return {"ema_bench": f"too short for metrics: run longer than the settle time ({self.settle_s:g} s)"}
-        out = _tracking(self.ref, self.act, self.cmd, dt)
+        out = _tracking(self.ref, self.act, self.cmd, dt, current=self.current, r_ohm=self.r_ohm)
         out["metrics_window_s"] = [self.settle_s, round(self.t_last, 3)]
         return out
 
 
-def _tracking(ref, act, cmd, dt: float, prefix: str = "") -> dict:
+def _tracking(ref, act, cmd, dt: float, prefix: str = "", current=None, r_ohm: float | None = None) -> dict:
     """tools.metrics.tracking_metrics over the samples where the command was known (accepted on the bus)."""
     from tools import metrics as tm
 
@@ -134,14 +136,28 @@ def _tracking(ref, act, cmd, dt: float, prefix: str = "") -> dict:
     if len(keep) < 4:
         return {}
     r, a, c = [ref[k] for k in keep], [act[k] for k in keep], [cmd[k] for k in keep]
-    m = tm.tracking_metrics(None, r, a, c, dt)
+    cur = [current[k] for k in keep] if current is not None else None
+    m = tm.tracking_metrics(None, r, a, c, dt, current=cur, r_ohm=r_ohm)
     if prefix:
         return {"pressure_rms_error_kg": m["rms_error_kg"], "pressure_max_error_kg": m["max_error_kg"],
                 "phase_lag_ms": m["phase_lag_ms"], "chattering_p_kg": m["chattering_p_kg"],
                 "chattering_i_a": m["chattering_i_a"]}
-    return {"rms_error_kg": round(m["rms_error_kg"], 4), "max_error_kg": round(m["max_error_kg"], 4),
-            "phase_lag_ms": round(m["phase_lag_ms"], 3), "chattering": round(m["chattering_p_kg"], 5),
-            "chattering_current_a": round(m["chattering_i_a"], 5)}
+    out = {"rms_error_kg": m["rms_error_kg"], "max_error_kg": m["max_error_kg"], "phase_lag_ms": m["phase_lag_ms"],
+           "chattering": m["chattering_p_kg"], "chattering_current_a": m["chattering_i_a"],
+           "chattering_current_excl_corners_a": m["chattering_i_excl_corners_a"], "rms_current_a": m["rms_current_a"]}
+    if r_ohm is not None:
+        out["copper_loss_j"] = m["copper_loss_j"]
+    return out
+
+
+BENCH_DIGITS = {"rms_error_kg": 4, "max_error_kg": 4, "phase_lag_ms": 3, "chattering": 5, "chattering_current_a": 5,
+                "chattering_current_excl_corners_a": 5, "rms_current_a": 4, "copper_loss_j": 3}
+
+
+def rounded(metrics: dict) -> dict:
+    """The EMA bench metrics as summary.json gives them (far below their resolution: 1/16 kg, 1/1024 A)."""
+    return {k: round(v, BENCH_DIGITS[k]) if k in BENCH_DIGITS and isinstance(v, float) else v
+            for k, v in metrics.items()}
 
 
 def _finite(d: dict) -> dict:

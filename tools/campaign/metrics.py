@@ -38,6 +38,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "phase_lag_ms": ("ms", "lag of the actual pressure behind the command (cross-correlation peak)"),
     "chattering_p_kg": ("kg", "chattering index of the actual pressure: RMS of its 2nd difference per 1 ms tick"),
     "chattering_i_a": ("A", "chattering index of the motor current command"),
+    "chattering_i_excl_corners_a": ("A", "the same away from the reference's corners (EMA bench, tools/metrics.py)"),
+    "rms_current_a": ("A", "RMS of the true motor current (EMA bench)"),
+    "copper_loss_j": ("J", "winding heat R * integral of i^2 dt of the true motor current (EMA bench)"),
     "deadline_misses": ("-", "lockstep ticks some node did not answer in time (summary.json)"),
     "frames_rejected": ("-", "frames rejected by the nodes' rx checks, all nodes (summary.json)"),
     "bus_load_brake": ("-", "measured load of the brake bus at 1 Mbit/s (bus.log, stuffed bits)"),
@@ -120,7 +123,9 @@ _RUN_METRICS = {"max_slip": "max_slip_above_10ms", "max_slip_active": "max_slip_
                 "chattering_p_kg": "chattering_p_kg", "chattering_i_a": "chattering_i_a"}
 # campaign name -> summary.json key of the EMA bench
 _BENCH_METRICS = {"pressure_rms_error_kg": "rms_error_kg", "pressure_max_error_kg": "max_error_kg",
-                  "phase_lag_ms": "phase_lag_ms", "chattering_p_kg": "chattering", "chattering_i_a": "chattering_current_a"}
+                  "phase_lag_ms": "phase_lag_ms", "chattering_p_kg": "chattering", "chattering_i_a": "chattering_current_a",
+                  "chattering_i_excl_corners_a": "chattering_current_excl_corners_a", "rms_current_a": "rms_current_a",
+                  "copper_loss_j": "copper_loss_j"}
 
 
 def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:

@@ -209,9 +209,9 @@ def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str
     ema_only = cfg.mode == "ema-bench"
     if ema_only:
         settle = inproc.bench_settle_s if inproc is not None else None
-        if settle is None:           # the start transient; a short bench keeps its last 70 %
-            settle = min(EMA_SETTLE_S, 0.3 * cfg.duration) if cfg.duration else EMA_SETTLE_S
-        metrics = BenchMetrics(settle)
+        if settle is None:           # the start transient: the first second, or half of a bench shorter than 2 s
+            settle = min(EMA_SETTLE_S, 0.5 * cfg.duration) if cfg.duration else EMA_SETTLE_S
+        metrics = BenchMetrics(settle, r_ohm=plant_cfg.R)
     else:
         limits = run_limits(cfg, inproc)
         metrics = BrakingMetrics(plant_cfg.runway, limits["lambda_star"], limits["lambda_max"], limits["v_cutout"])
