@@ -15,8 +15,14 @@ class AbsDesignState:
     def __init__(self):
         self.mode = TOUCHDOWN_WAIT
         self.wow_cnt = 0
+        self.td_cnt = 0
+        self.gnd = 0
+        self.w_low = math.inf
         self.ema_ok = 0
         self.power_up = 0
+        self.lam_star = 0.0
+        self.qb2 = 0.0
+        self.dmin = 0.0
         self.lam_r = 0.0
         self.dlam_r = 0.0
         self.integ = 0.0
@@ -36,10 +42,10 @@ class AbsDesign:
         self.thrust = v["residual_thrust_n"]
         rw = cal["runways"][cal["runway"]]
         self.c1, self.c2, self.c3 = rw["c1"], rw["c2"], rw["c3"]
-        self.lam_star, lam_max = rw["lambda_ref"], rw["lambda_max"]
-        self.qb2 = (lam_max - self.lam_star) ** 2
-        self.dmin = self.qb2 * cal["blf"]["barrier_floor"]
+        self.lam_ref, self.lam_max = rw["lambda_ref"], rw["lambda_max"]
+        self.floor = cal["blf"]["barrier_floor"]
         self.k1 = cal["blf"]["k1"]
+        self.bvs = cal["blf"]["barrier_v_sched_mps"]
         self.wn = cal[self.variant]["ref_wn_rad_s"]
         if self.variant == "pid":
             p = cal["pid"]
@@ -49,6 +55,8 @@ class AbsDesign:
         lg = cal["logic"]
         self.enabled = lg["enabled"]
         self.wow_n = max(1, math.ceil(lg["wow_confirm_ms"] * 1000 / cal["period_us"]))
+        self.td_n = max(1, math.ceil(lg["touchdown_timeout_ms"] * 1000 / cal["period_us"]))
+        self.rise = lg["spinup_rise_mps"]
         self.ema_rec_n = max(1, math.ceil(lg["ema_recovery_ms"] * 1000 / cal["period_us"]))
         self.power_up_n = max(1, math.ceil(lg["power_up_ms"] * 1000 / cal["period_us"]))
         self.spin, self.vcut, self.vhyst = lg["spinup_ratio"], lg["v_cutout_mps"], lg["v_cutout_hyst_mps"]
@@ -57,7 +65,13 @@ class AbsDesign:
         st = AbsDesignState()
         st.mode = TOUCHDOWN_WAIT if self.enabled else OFF
         st.ema_ok = self.ema_rec_n
+        self.set_slip_targets(st, self.lam_ref, self.lam_max)
         return st
+
+    def set_slip_targets(self, st, lam_star, lam_max):
+        st.lam_star = lam_star
+        st.qb2 = (lam_max - lam_star) ** 2
+        st.dmin = st.qb2 * self.floor
 
     def mu(self, lam):
         lam = min(max(lam, 0.0), 1.0)
@@ -71,12 +85,16 @@ class AbsDesign:
         forces = self.n * mu * nb + self.kd * v * v - self.thrust
         return (self.r / self.kb) * mu * nb - (self.bw / self.kb) * w + self.iw / (self.kb * self.r * self.m) * (1 - lam) * forces
 
+    def barrier_sched(self, v):
+        """min(1, Vx / barrier_v_sched_mps); 1 for the paper's unscheduled law (0)."""
+        return min(1.0, v / self.bvs) if self.bvs > 0 else 1.0
+
     def law_blf(self, st, lam, v, w):
         self._ref(st)
         z1 = lam - st.lam_r
-        d = max(self.qb2 - z1 * z1, self.dmin)
+        d = max(st.qb2 - z1 * z1, st.dmin)
         bracket = -d * self.k1 * z1 + st.dlam_r
-        return self.f1_pressure(lam, v, w) + v * self.iw / (self.kb * self.r) * bracket - z1 / d
+        return self.f1_pressure(lam, v, w) + v * self.iw / (self.kb * self.r) * bracket - z1 / d * self.barrier_sched(v)
 
     def law_pid(self, st, lam, v, w, pilot):
         self._ref(st)
@@ -90,9 +108,27 @@ class AbsDesign:
         return pd + st.integ
 
     def _ref(self, st):
-        acc = self.wn ** 2 * (self.lam_star - st.lam_r) - 2 * self.wn * st.dlam_r
+        acc = self.wn ** 2 * (st.lam_star - st.lam_r) - 2 * self.wn * st.dlam_r
         st.dlam_r += acc * self.dt
         st.lam_r += st.dlam_r * self.dt
+
+    def _touchdown(self, st, ws_ok, ac_ok, wow, wr_min, v):
+        if ac_ok:
+            st.wow_cnt = min(st.wow_cnt + 1, self.wow_n) if wow else 0
+            if st.wow_cnt >= self.wow_n:
+                st.td_cnt = min(st.td_cnt + 1, self.td_n)
+                if st.td_cnt >= self.td_n or (ws_ok and wr_min >= self.spin * v):
+                    st.gnd = 1
+            else:
+                st.td_cnt = 0
+                st.gnd = 0
+            st.w_low = wr_min if ws_ok else math.inf
+        elif not st.gnd and ws_ok:
+            if wr_min < st.w_low:
+                st.w_low = wr_min
+            elif wr_min - st.w_low >= self.rise:
+                st.gnd = 1
+        return st.gnd
 
     def step(self, st, inputs):
         valid = inputs["valid"]
@@ -101,7 +137,8 @@ class AbsDesign:
         pilot = st.pilot
         es = inputs["EMA_STATUS"]
         ema_bad = not valid["EMA_STATUS"] or any(es.get(k, 0) for k in ("FltCmdTimeout", "FltMotorFb", "FltOverCurrent", "FltOverPressure"))
-        inputs_ok = valid["WHEEL_SPEED"] and valid["AIRCRAFT_SPEED"] and valid["EMA_STATUS"]
+        ws_ok, ac_ok = valid["WHEEL_SPEED"], valid["AIRCRAFT_SPEED"]
+        inputs_ok = ws_ok and ac_ok and valid["EMA_STATUS"]
         if st.power_up >= 0:
             st.power_up = -1 if inputs_ok else min(st.power_up + 1, self.power_up_n + 1)
         powering_up = 0 < st.power_up <= self.power_up_n
@@ -115,34 +152,28 @@ class AbsDesign:
         w1, w2 = _dec(ws["Omega1"], sf.WHEEL_SPEED_OMEGA1), _dec(ws["Omega2"], sf.WHEEL_SPEED_OMEGA2)
         wr_min = min(w1, w2) * self.r
         lam = min(max((v - wr_min) / v, -1.0), 1.0) if v > 0.5 else 0.0
+        gnd = self._touchdown(st, ws_ok, ac_ok, ac["WeightOnWheels"], wr_min, v)
         mode = st.mode
         if not self.enabled:
             mode = OFF
-        elif powering_up:
+        elif powering_up or not gnd:
             mode = TOUCHDOWN_WAIT
-        elif not (valid["WHEEL_SPEED"] and valid["AIRCRAFT_SPEED"]):
+        elif not (ws_ok and ac_ok) or st.ema_ok < self.ema_rec_n:
             mode = FAILSAFE_PILOT
-        else:
-            st.wow_cnt = min(st.wow_cnt + 1, self.wow_n) if ac["WeightOnWheels"] else 0
-            if st.ema_ok < self.ema_rec_n:
-                mode = FAILSAFE_PILOT
-            elif mode in (ANTISKID, LOW_SPEED_PASSTHROUGH):
-                if st.wow_cnt == 0:
-                    mode = TOUCHDOWN_WAIT
-                elif mode == ANTISKID and v < self.vcut:
-                    mode = LOW_SPEED_PASSTHROUGH
-                elif mode == LOW_SPEED_PASSTHROUGH and v > self.vcut + self.vhyst:
-                    mode = ANTISKID
-                    self._enter(st, lam)
+        elif mode in (ANTISKID, LOW_SPEED_PASSTHROUGH):
+            if mode == ANTISKID and v < self.vcut:
+                mode = LOW_SPEED_PASSTHROUGH
+            elif mode == LOW_SPEED_PASSTHROUGH and v > self.vcut + self.vhyst:
+                mode = ANTISKID
+                self._enter(st, lam)
+        elif wr_min >= self.spin * v:
+            if v < self.vcut:
+                mode = LOW_SPEED_PASSTHROUGH
             else:
-                if st.wow_cnt >= self.wow_n and wr_min >= self.spin * v:
-                    if v < self.vcut:
-                        mode = LOW_SPEED_PASSTHROUGH
-                    else:
-                        mode = ANTISKID
-                        self._enter(st, lam)
-                elif mode == FAILSAFE_PILOT:
-                    mode = TOUCHDOWN_WAIT
+                mode = ANTISKID
+                self._enter(st, lam)
+        else:
+            mode = TOUCHDOWN_WAIT
         st.mode = mode
         if mode == ANTISKID:
             w = 0.5 * (w1 + w2)
@@ -155,7 +186,7 @@ class AbsDesign:
         return st, {"p_cmd_kg": p, "mode": mode, "slip": lam, "slip_ref": st.lam_r}
 
     def _enter(self, st, lam):
-        st.lam_r = min(max(lam, 0.0), self.lam_star)
+        st.lam_r = min(max(lam, 0.0), st.lam_star)
         st.dlam_r = 0.0
         st.integ = 0.0
         st.e_f = 0.0

@@ -196,7 +196,7 @@ def test_time_varying_reference_starts_at_slip_and_is_smooth(runway, lam_star):
     dt = 0.002
     d1 = [(b - a) / dt for a, b in zip(refs, refs[1:])]
     d2 = [(b - a) / dt for a, b in zip(d1, d1[1:])]
-    wn = 8.0
+    wn = load_calibration("abs")["blf"]["ref_wn_rad_s"]
     assert max(d1) <= (lam_star - 0.01) * wn / math.e * 1.05 + 0.01   # bounded first derivative
     assert min(d1) >= -0.01                                            # no overshoot
     assert max(abs(x) for x in d2) <= (lam_star - 0.01) * wn * wn * 1.1 + 5.0
@@ -239,23 +239,171 @@ def test_blf_command_is_model_balance_at_zero_error():
 
 
 @pytest.mark.parametrize("variant", ["blf", "pid"])
-def test_power_up_without_speeds_keeps_the_brakes_off_then_falls_back_to_pilot(variant):
+def test_power_up_without_speeds_keeps_the_brakes_off(variant):
     """At start the wheel and aircraft speeds may not have arrived yet (in the air, before the first frames):
-    touchdown protection holds for logic.power_up_ms = 500 ms; without them after that, pilot braking."""
+    no pressure during logic.power_up_ms = 500 ms, and none after it either while weight on wheels is unknown
+    and no wheel has spun up (touchdown protection holds in every mode)."""
     ctl = ctl_for(variant)
     s = ctl.init()
     modes, pressures = [], []
-    for _ in range(260):                                   # 520 ms at 2 ms
+    for _ in range(600):                                   # 1.2 s at 2 ms
         s, out = ctl.step(s, inp(v=70.0, wow=0, pilot=150.0, valid={"WHEEL_SPEED": False, "AIRCRAFT_SPEED": False}))
         modes.append(out["ABS_STATUS"]["Mode"])
         pressures.append(p_kg(out))
-    assert modes[:250] == [TOUCHDOWN_WAIT] * 250 and max(pressures[:250]) == 0
-    assert modes[250:] == [FAILSAFE_PILOT] * 10 and pressures[-1] == 150.0
+    assert set(modes) == {TOUCHDOWN_WAIT} and max(pressures) == 0
     assert out["ABS_STATUS"]["FltWheelSpeed"] == 1 and out["ABS_STATUS"]["FltAircraftSpeed"] == 1
+
+
+def test_power_up_on_the_ground_without_wheel_speed_brakes_after_the_touchdown_time_out():
+    ctl = ctl_for()
+    n_td = ctl._td_n                                       # touchdown_timeout_ms at 2 ms
+    s = ctl.init()
+    pressures = []
+    for _ in range(n_td + 20):
+        s, out = ctl.step(s, inp(v=0.0, wow=1, pilot=150.0, valid={"WHEEL_SPEED": False}))
+        pressures.append(p_kg(out))
+    first = pressures.index(150.0)
+    assert max(pressures[:first]) == 0 and out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT
+    assert first == ctl._wow_n + n_td - 2                  # WOW confirmed, then the time-out (0-based sample)
 
 
 def test_power_up_ends_once_the_speeds_were_heard():
     ctl = ctl_for()
-    s, _ = run(ctl, 5, v=70.0, wow=0)                      # speeds valid once: power-up is over
-    s, out = ctl.step(s, inp(v=70.0, wow=0, pilot=150.0, valid={"WHEEL_SPEED": False}))
+    s, _ = run(ctl, 15, v=40.0, wow=1)                     # on the ground, wheels turning: power-up is over
+    s, out = ctl.step(s, inp(v=40.0, wow=1, pilot=150.0, valid={"WHEEL_SPEED": False}))
     assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT and p_kg(out) == 150.0
+
+
+# ----------------------------------------------------------------------------- touchdown protection, every mode
+AIR_LOSSES = [({"valid": {"WHEEL_SPEED": False}}, "FltWheelSpeed"),
+              ({"valid": {"AIRCRAFT_SPEED": False}}, "FltAircraftSpeed"),
+              ({"valid": {"EMA_STATUS": False}}, "FltEmaStatus"),
+              ({"ema": {"FltCmdTimeout": 1}}, "FltEmaReported"),
+              ({"ema": {"FltOverCurrent": 1}}, "FltEmaReported")]
+
+
+@pytest.mark.parametrize("variant", ["blf", "pid"])
+@pytest.mark.parametrize("fault,flag", AIR_LOSSES)
+def test_no_pressure_in_the_air_whatever_input_is_lost(variant, fault, flag):
+    """The issue-10 case: a failure in the air used to put the full pedal on the wheels (FAILSAFE_PILOT)."""
+    ctl = ctl_for(variant)
+    s, _ = run(ctl, 50, v=70.0, wow=0, pilot=150.0)         # airborne, all inputs valid
+    for _ in range(1000):                                   # 2 s of the failure, still airborne
+        s, out = ctl.step(s, inp(v=70.0, wow=0, pilot=150.0, **fault))
+        assert p_kg(out) == 0 and out["ABS_STATUS"]["Mode"] == TOUCHDOWN_WAIT and out["ABS_STATUS"][flag] == 1
+    for _ in range(15):                                     # input back: still no pressure in the air
+        s, out = ctl.step(s, inp(v=70.0, wow=0, pilot=150.0))
+        assert p_kg(out) == 0
+    for _ in range(15):                                     # touchdown, wheels spinning: slip control
+        s, out = ctl.step(s, inp(v=55.0, wow=1, pilot=150.0))
+    assert out["ABS_STATUS"]["Mode"] == ANTISKID
+
+
+@pytest.mark.parametrize("fault", [{"valid": {"EMA_STATUS": False}}, {"ema": {"FltMotorFb": 1}}])
+def test_ema_failure_through_touchdown_releases_the_pilot_once_the_wheels_spun_up(fault):
+    ctl = ctl_for()
+    s, _ = run(ctl, 5, v=60.0, wow=0, pilot=150.0)          # power-up over (every input heard once)
+    for _ in range(50):
+        s, out = ctl.step(s, inp(v=60.0, wow=0, pilot=150.0, **fault))
+        assert p_kg(out) == 0
+    modes = []
+    for k in range(30):                                     # touchdown on wheels at rest, spinning up after 10 ms
+        s, out = ctl.step(s, inp(v=55.0, wow=1, slip=1.0 if k < 5 else 0.05, pilot=150.0, **fault))
+        modes.append(out["ABS_STATUS"]["Mode"])
+        if modes[-1] != FAILSAFE_PILOT:
+            assert p_kg(out) == 0
+    n = modes.index(FAILSAFE_PILOT)
+    assert n == ctl._wow_n - 1 and p_kg(out) == 150.0       # WOW confirmed and spun up: unmodulated pilot
+
+
+def test_wheel_speed_lost_through_touchdown_waits_for_the_touchdown_time_out():
+    ctl = ctl_for()
+    s, _ = run(ctl, 50, v=60.0, wow=0, pilot=150.0, valid={"WHEEL_SPEED": False})
+    pressures = []
+    for _ in range(ctl._wow_n + ctl._td_n + 10):
+        s, out = ctl.step(s, inp(v=55.0, wow=1, pilot=150.0, valid={"WHEEL_SPEED": False}))
+        pressures.append(p_kg(out))
+    first = pressures.index(150.0)
+    assert max(pressures[:first]) == 0 and first == ctl._wow_n + ctl._td_n - 2
+    assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT
+    assert ctl._td_n == 4000                                # touchdown_timeout_ms = 8 s (docs/firmware.md)
+
+
+def test_wheel_speed_lost_after_spin_up_keeps_pilot_braking():
+    """Spin-up seen before the loss: the protection is not re-armed (only a valid WOW = 0 re-arms it)."""
+    ctl = ctl_for()
+    s, _ = run(ctl, 20, v=50.0, wow=1)
+    s, out = ctl.step(s, inp(v=50.0, pilot=99.0, valid={"WHEEL_SPEED": False}))
+    assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT and p_kg(out) == 99.0
+    s, out = ctl.step(s, inp(v=50.0, wow=0, pilot=99.0, valid={"WHEEL_SPEED": False}))   # bounce
+    assert out["ABS_STATUS"]["Mode"] == TOUCHDOWN_WAIT and p_kg(out) == 0
+
+
+def test_aircraft_speed_lost_on_the_ground_holds_the_ground_state():
+    ctl = ctl_for()
+    s, _ = run(ctl, 20, v=50.0, wow=1)
+    for _ in range(500):
+        s, out = ctl.step(s, inp(v=50.0, wow=0, pilot=120.0, valid={"AIRCRAFT_SPEED": False}))
+        assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT and p_kg(out) == 120.0
+
+
+def test_aircraft_speed_lost_in_the_air_brakes_only_after_a_wheel_spin_up():
+    """WOW unknown: a rise of the slower wheel by logic.spinup_rise_mps (5 m/s) is the touchdown. Wheels
+    already turning in the air (the paper's pre-spun wheels) never rise, so the brakes stay off."""
+    ctl = ctl_for()
+    lost = {"AIRCRAFT_SPEED": False}
+    s, _ = run(ctl, 50, v=60.0, wow=0, pilot=150.0)
+    for k in range(1000):                                   # coasting wheels spin down slowly: no pressure
+        s, out = ctl.step(s, inp(v=60.0 - 0.002 * k, wow=0, pilot=150.0, valid=lost))
+        assert p_kg(out) == 0 and out["ABS_STATUS"]["Mode"] == TOUCHDOWN_WAIT
+    ctl2 = ctl_for()
+    s, _ = run(ctl2, 50, v=60.0, slip=1.0, wow=0, pilot=150.0)   # wheels at rest in the air (a real aircraft)
+    pressures = []
+    for w_mps in [0.0] * 10 + [2.0, 4.0, 4.9, 5.2, 8.0, 20.0]:  # runway spins the wheels up
+        s, out = ctl2.step(s, inp(v=60.0, slip=1 - w_mps / 60.0, wow=0, pilot=150.0, valid=lost))
+        pressures.append(p_kg(out))
+    assert pressures[:13] == [0.0] * 13 and pressures[13:] == [150.0] * 3
+    assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT
+
+
+def test_anti_skid_off_has_no_touchdown_protection():
+    """logic.enabled = false is the anti-skid switched off: pilot braking, no protection (practice)."""
+    ctl = ctl_for(logic={"enabled": False})
+    s, out = run(ctl, 3, v=70.0, wow=0, pilot=60.0, valid={"EMA_STATUS": False})
+    assert out["ABS_STATUS"]["Mode"] == OFF and p_kg(out) == 60.0
+
+
+# ----------------------------------------------------------------------------- slip targets, barrier schedule
+def test_slip_targets_set_in_a_step_move_the_reference_and_the_barrier():
+    """The one input of the slip law's targets (for an online friction-peak estimator, issue 11)."""
+    ctl = ctl_for(runway="dry")
+    s, _ = run(ctl, 15, v=40.0)
+    ctl.set_slip_targets(s, round(0.12 * 2**28), round(0.15 * 2**28))
+    for _ in range(1500):
+        s, out = ctl.step(s, inp(v=40.0, slip=0.12))
+    assert abs(out["ABS_STATUS"]["SlipRef"] / 65536 - 0.12) < 1e-4
+    assert abs(s.qb2 / 2**32 - 0.03 ** 2) < 1e-9 and abs(s.dmin / 2**32 - 0.05 * 0.03 ** 2) < 1e-9
+    assert all(isinstance(getattr(s, a), int) for a in ("lam_star", "qb2", "dmin"))
+
+
+def _blf_pressure(ctl, v, z1_frac):
+    s, _ = run(ctl, 15, v=v, slip=0.0)
+    for _ in range(1500):
+        s, _ = ctl.step(s, inp(v=v, slip=0.161))
+    lam = 0.161 + z1_frac * 0.039
+    st_copy = type(s)()
+    for a in type(s).__slots__:
+        setattr(st_copy, a, getattr(s, a))
+    _, out = ctl.step(st_copy, inp(v=v, slip=lam, pilot=4000.0))
+    return p_kg(out), lam - s.lam_r / 2**28
+
+
+@pytest.mark.parametrize("v", [8.0, 15.0, 29.0, 45.0])
+def test_barrier_term_is_scheduled_with_speed_below_v_sched(v):
+    """p_paper - p_scheduled = (1 - min(1, Vx/30)) z1/(q_b^2 - z1^2): only the barrier term changes."""
+    sched, paper = ctl_for(), ctl_for(blf={"barrier_v_sched_mps": 0.0})
+    assert sched.speed_scheduled and not paper.speed_scheduled
+    p_s, z1 = _blf_pressure(sched, v, 0.5)
+    p_p, _ = _blf_pressure(paper, v, 0.5)
+    barrier = z1 / (0.039 ** 2 - z1 ** 2)
+    assert abs((p_s - p_p) - (1 - min(1.0, v / 30.0)) * barrier) < 0.2

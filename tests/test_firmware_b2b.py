@@ -11,7 +11,7 @@ import firmware.ema as fe
 from design_models.abs import AbsDesign
 from design_models.ema import EmaDesign
 from firmware import signal_formats as sf
-from tools.closedloop import encode, load_calibration, simulate
+from tools.closedloop import CAL_DIR, encode, load_calibration, simulate
 
 ABS_RUN_BOUND_KG = {"blf": 0.25, "pid": 2.5}   # pid: the open-loop replay integrates quantisation differences
 ABS_STEP_BOUND_KG = 0.1
@@ -19,7 +19,7 @@ EMA_BOUND_A = 0.01
 
 
 @functools.lru_cache(maxsize=None)
-def recorded(runway: str):
+def recorded(runway: str, v0: float = 72.0, duration: float | None = 12.0):
     rec_a, rec_e = [], []
     oa, oe = fa.AbsController.step, fe.EmaController.step
 
@@ -33,17 +33,25 @@ def recorded(runway: str):
 
     fa.AbsController.step, fe.EmaController.step = sa, se
     try:
-        simulate(runway, duration=12.0)
+        simulate(runway, v0, duration=duration)
     finally:
         fa.AbsController.step, fe.EmaController.step = oa, oe
     return rec_a, rec_e
 
 
+# 72 m/s for 12 s: touchdown and ANTISKID above the 30 m/s of the schedules; 30 m/s to standstill: the
+# scheduled range, the low-speed cut-out
+STARTS = {"72mps-12s": (72.0, 12.0), "30mps-stop": (30.0, None)}
+
+
+@pytest.mark.parametrize("start", list(STARTS))
+@pytest.mark.parametrize("calibration", ["abs.toml", "abs-paper.toml"])
 @pytest.mark.parametrize("runway", ["dry", "icy"])
 @pytest.mark.parametrize("variant", ["blf", "pid"])
-def test_abs_recorded(runway, variant):
-    rec_a, _ = recorded(runway)
-    cal = load_calibration("abs", overrides={"variant": variant, "runway": runway})
+def test_abs_recorded(runway, variant, calibration, start):
+    """Both calibrations (speed-scheduled laws, the paper's unscheduled ones) on the same recorded inputs."""
+    rec_a, _ = recorded(runway, *STARTS[start])
+    cal = load_calibration("abs", CAL_DIR / calibration, overrides={"variant": variant, "runway": runway})
     f, d = fa.make_abs(cal), AbsDesign(cal)
     sf_, sd = f.init(), d.init()
     worst = 0.0
@@ -74,13 +82,14 @@ def test_ema_recorded(variant):
 
 @settings(max_examples=300, deadline=None)
 @given(st.sampled_from(["dry", "icy"]), st.floats(5.0, 60.0), st.floats(-0.05, 0.5), st.floats(0.0, 0.2),
-       st.floats(-1.0, 1.0))
-def test_abs_blf_random_step(runway, v, slip, lam_r, dlam_r):
-    cal = load_calibration("abs", overrides={"runway": runway})
+       st.floats(-1.0, 1.0), st.sampled_from([0.0, 30.0, 45.0]))
+def test_abs_blf_random_step(runway, v, slip, lam_r, dlam_r, v_sched):
+    cal = load_calibration("abs", overrides={"runway": runway, "blf": {"barrier_v_sched_mps": v_sched}})
     f, d = fa.make_abs(cal), AbsDesign(cal)
     sf_, sd = f.init(), d.init()
     sf_.mode = sd.mode = fa.ANTISKID
     sf_.wow_cnt = sd.wow_cnt = 100
+    sf_.gnd = sd.gnd = 1
     sf_.lam_r, sf_.dlam_r = round(lam_r * 2**28), round(dlam_r * 2**28)
     sd.lam_r, sd.dlam_r = sf_.lam_r / 2**28, sf_.dlam_r / 2**28
     w = v * (1 - slip) / 0.18
@@ -96,10 +105,42 @@ def test_abs_blf_random_step(runway, v, slip, lam_r, dlam_r):
     # the barrier term z1/(q_b^2 - z1^2) has slope up to 1/D_min in z1: allow its sensitivity to the
     # fixed-point slip's error (up to 2 LSB: wheel-speed product truncation + rounded division)
     z1 = od["slip"] - sd.lam_r
-    dmin = d.dmin
-    dd = max(d.qb2 - z1 * z1, dmin)
-    slope = (d.qb2 + z1 * z1) / dd ** 2 if dd > dmin else 1 / dmin
+    dmin = sd.dmin
+    qb2 = sd.qb2
+    dd = max(qb2 - z1 * z1, dmin)
+    slope = (qb2 + z1 * z1) / dd ** 2 if dd > dmin else 1 / dmin
     assert abs(of["PRESSURE_CMD"]["PressureCmd"] / 16 - od["p_cmd_kg"]) <= ABS_STEP_BOUND_KG + slope * 2 * 2**-16
+
+
+# mode logic (touchdown protection, failsafe, cut-out) on random input sequences: inputs kept off the decision
+# boundaries (spin-up ratio 0.9, spin-up rise 5 m/s, cut-out 4/5 m/s), where float and fixed point may differ
+_SLIPS = (0.0, 0.02, 0.3, 1.0)
+_SPEEDS = (0.0, 3.0, 20.0, 55.0)
+_step = st.tuples(st.sampled_from(_SPEEDS), st.sampled_from(_SLIPS), st.integers(0, 1), st.booleans(), st.booleans(),
+                  st.booleans(), st.sampled_from([0, 0, 0, 1]), st.integers(1, 40))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(["blf", "pid"]), st.lists(_step, min_size=1, max_size=25))
+def test_abs_mode_logic_random_sequences(variant, seq):
+    cal = load_calibration("abs", overrides={"variant": variant, "logic": {"touchdown_timeout_ms": 40}})
+    f, d = fa.make_abs(cal), AbsDesign(cal)
+    sf_, sd = f.init(), d.init()
+    for v, slip, wow, ws_ok, ac_ok, es_ok, ema_flt, n in seq:
+        w = v * (1 - slip) / 0.18
+        i = {"WHEEL_SPEED": {"Omega1": encode(w, sf.WHEEL_SPEED_OMEGA1), "Omega2": encode(w, sf.WHEEL_SPEED_OMEGA2)},
+             "AIRCRAFT_SPEED": {"Vx": encode(v, sf.AIRCRAFT_SPEED_VX), "WeightOnWheels": wow},
+             "PILOT_BRAKE": {"PilotDemand": encode(150.0, sf.PILOT_BRAKE_PILOT_DEMAND)},
+             "EMA_STATUS": {"PressureFb": 0, "MotorCurrent": 0, "FltCmdTimeout": ema_flt, "FltMotorFb": 0,
+                            "FltOverCurrent": 0, "FltOverPressure": 0},
+             "valid": {"WHEEL_SPEED": ws_ok, "AIRCRAFT_SPEED": ac_ok, "PILOT_BRAKE": True, "EMA_STATUS": es_ok}}
+        for _ in range(n):
+            sf_, of = f.step(sf_, i)
+            sd, od = d.step(sd, i)
+            assert of["ABS_STATUS"]["Mode"] == od["mode"]
+            assert sf_.gnd == sd.gnd
+            if od["mode"] != fa.ANTISKID:
+                assert of["PRESSURE_CMD"]["PressureCmd"] / 16 == od["p_cmd_kg"]
 
 
 @settings(max_examples=300, deadline=None)

@@ -38,11 +38,19 @@ _REF_FRAC = 28                                    # slip reference and its rate:
 class AbsState:
     """Preallocated controller state (mutated in place by step)."""
 
-    __slots__ = ("mode", "wow_cnt", "ema_ok", "power_up", "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf")
+    __slots__ = ("mode", "wow_cnt", "td_cnt", "gnd", "w_low", "ema_ok", "power_up", "lam_star", "qb2", "dmin",
+                 "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf")
 
     def __init__(self) -> None:
         self.mode = TOUCHDOWN_WAIT
         self.wow_cnt = 0       # consecutive WOW samples (saturating at the confirm count)
+        self.td_cnt = 0        # samples since WOW was confirmed (saturating at the touchdown time-out)
+        self.gnd = 0           # 1: on the ground and the wheels spun up: touchdown protection lifted
+        self.w_low = I32_MAX   # lowest wheel peripheral speed (Q16) while WOW is unknown and gnd = 0
+        # slip targets the law reads (set_slip_targets): lambda* Q28, q_b^2 and its floor Q32
+        self.lam_star = 0
+        self.qb2 = 0
+        self.dmin = 1
         self.ema_ok = 0        # consecutive samples with EMA_STATUS valid and no EMA fault bit (saturating)
         self.power_up = 0      # samples since start without all inputs valid at once; -1 once they were
         self.lam_r = 0         # slip reference, Q28
@@ -109,12 +117,16 @@ class AbsController:
         self._A2 = to_q(bw / kb, 24, f"{v}.axle_friction_nms")        # kg per rad/s
         self._A3 = to_q(iw / (kb * r * m), 24, f"{v}.kb_nm_per_kg")   # kg per N
         self._A4 = to_q(iw / (kb * r), 24, f"{v}.kb_nm_per_kg")       # kg s / m
-        self._lam_star28 = to_q(lam_ref, _REF_FRAC)
-        qb = lam_max - lam_ref
-        self._qb2_32 = to_q(qb * qb, 32, f"runways.{self.runway}.lambda_max")
+        # the runway table's lambda*, lambda_max: the slip targets at init (set_slip_targets may change them)
+        self._lam_ref28 = to_q(lam_ref, _REF_FRAC, f"runways.{self.runway}.lambda_ref")
+        self._lam_max28 = to_q(lam_max, _REF_FRAC, f"runways.{self.runway}.lambda_max")
+        self._floor30 = max(1, to_q(cal.num("blf.barrier_floor", 0, 1, lo_open=True, hi_open=True), 30, "blf.barrier_floor"))
         sec = self.variant
-        self._dmin32 = max(1, to_q(qb * qb * cal.num("blf.barrier_floor", 0, 1, lo_open=True, hi_open=True), 32, "blf.barrier_floor"))
         self._k1 = to_q(cal.num("blf.k1", 0, 1e4), 16, "blf.k1")
+        # barrier term scaled by min(1, Vx / v): its loop gain k_b r/(Vx I_w) grows as 1/Vx (0: the paper's law)
+        bvs = cal.num("blf.barrier_v_sched_mps", 0, 256)
+        self._inv_bvs24 = to_q(1 / bvs, 24, "blf.barrier_v_sched_mps") if bvs > 0 else 0
+        self._bvs16 = to_q(bvs, 16, "blf.barrier_v_sched_mps")
         wn = cal.num(f"{sec}.ref_wn_rad_s", 0.1, 100)
         self._wn2_16 = to_q(wn * wn, 16, f"{sec}.ref_wn_rad_s")
         self._2wn16 = to_q(2 * wn, 16, f"{sec}.ref_wn_rad_s")
@@ -126,10 +138,16 @@ class AbsController:
             self._dfa = to_q(1 - math.exp(-2 * math.pi * fc * period_us * 1e-6), 16, "pid.d_filter_hz")
             vs = cal.num("pid.v_sched_mps", 0, 256)
             self._inv_vs16 = to_q(1 / vs, 24, "pid.v_sched_mps") if vs > 0 else 0
+        # the law in use is speed-scheduled (BLF barrier term, PID gains) or the paper's unscheduled form
+        self.speed_scheduled = bool(self._inv_vs16) if self.variant == "pid" else bool(self._inv_bvs24)
         lg = "logic"
         self.enabled = cal.flag(f"{lg}.enabled")
         self._wow_n = max(1, (cal.integer(f"{lg}.wow_confirm_ms", 0, 10_000) * 1000 + period_us - 1) // period_us)
         self._spin16 = to_q(cal.num(f"{lg}.spinup_ratio", 0, 1), 16)
+        # touchdown protection: pressure this long after confirmed WOW even without a seen spin-up (wheel
+        # speed lost); with WOW unknown (AIRCRAFT_SPEED lost) a rise of the wheel speed by this much is spin-up
+        self._td_n = max(1, (cal.integer(f"{lg}.touchdown_timeout_ms", 0, 60_000) * 1000 + period_us - 1) // period_us)
+        self._rise16 = to_q(cal.num(f"{lg}.spinup_rise_mps", 0, 255, lo_open=True), 16, f"{lg}.spinup_rise_mps")
         # EMA_STATUS valid and fault-free this long before leaving FAILSAFE_PILOT (at least one sample)
         self._ema_rec_n = max(1, (cal.integer(f"{lg}.ema_recovery_ms", 0, 10_000) * 1000 + period_us - 1) // period_us)
         # power-up: no pressure until wheel and aircraft speed have been heard once, for at most this long
@@ -143,7 +161,20 @@ class AbsController:
         st = AbsState()
         st.mode = TOUCHDOWN_WAIT if self.enabled else OFF
         st.ema_ok = self._ema_rec_n     # the EMA is taken as healthy at power-up (no 50 ms start delay)
+        self.set_slip_targets(st, self._lam_ref28, self._lam_max28)
         return st
+
+    def set_slip_targets(self, st: AbsState, lam_star28: int, lam_max28: int) -> None:
+        """The one place the slip law's targets are set: lambda* (end value of the reference) and lambda_max
+        (barrier bound q_b = lambda_max - lambda*), Q28 like the reference. Integer only, so it may run in a
+        step (e.g. fed by an online friction-peak estimator); init sets the calibration's runway table."""
+        one = 1 << _REF_FRAC
+        lam_star28 = clamp(lam_star28, 1, one - 2)
+        qb = clamp(lam_max28, lam_star28 + 1, one - 1) - lam_star28
+        st.lam_star = lam_star28
+        st.qb2 = (qb * qb + (1 << 23)) >> 24                               # Q32
+        dmin = (st.qb2 * self._floor30) >> 30
+        st.dmin = dmin if dmin > 0 else 1
 
     def step(self, st: AbsState, inputs):
         valid = inputs["valid"]
@@ -183,40 +214,36 @@ class AbsController:
             lam = clamp(lam, -(1 << 16), 1 << 16)
         else:
             lam = 0
+        gnd = self._touchdown(st, flt_ws, flt_ac, ac["WeightOnWheels"], wr_min, v16)
         mode = st.mode
         if not self.enabled:
-            mode = OFF
-        elif powering_up:
-            mode = TOUCHDOWN_WAIT                     # no pressure in the air before the inputs are known
+            mode = OFF                                # anti-skid switched off: no protection, pilot braking
+        elif powering_up or not gnd:
+            # touchdown protection, in every mode (failsafe included): no pressure in the air or before
+            # the wheels have spun up (or touchdown_timeout_ms after WOW when spin-up cannot be seen)
+            mode = TOUCHDOWN_WAIT
         elif flt_ws or flt_ac:
             mode = FAILSAFE_PILOT                     # anti-skid inoperative: unmodulated pilot braking
-        else:
-            if ac["WeightOnWheels"]:
-                if st.wow_cnt < self._wow_n:
-                    st.wow_cnt += 1
+        elif st.ema_ok < self._ema_rec_n:
+            # EMA_STATUS lost or an EMA fault bit, or not yet fault-free for ema_recovery_ms:
+            # anti-skid must not depend on a failed actuator loop -> unmodulated pilot braking
+            mode = FAILSAFE_PILOT
+        elif mode == ANTISKID or mode == LOW_SPEED_PASSTHROUGH:
+            if mode == ANTISKID and v16 < self._vcut16:
+                mode = LOW_SPEED_PASSTHROUGH
+            elif mode == LOW_SPEED_PASSTHROUGH and v16 > self._vcut16 + self._vhyst16:
+                mode = ANTISKID
+                self._enter(st, lam)
+        elif (wr_min << 16) >= self._spin16 * v16:
+            # TOUCHDOWN_WAIT or FAILSAFE_PILOT recovering: slip control once the wheels turn at speed
+            # (a wheel locked during a failsafe episode is released until it has spun up again)
+            if v16 < self._vcut16:
+                mode = LOW_SPEED_PASSTHROUGH
             else:
-                st.wow_cnt = 0
-            if st.ema_ok < self._ema_rec_n:
-                # EMA_STATUS lost or an EMA fault bit, or not yet fault-free for ema_recovery_ms:
-                # anti-skid must not depend on a failed actuator loop -> unmodulated pilot braking
-                mode = FAILSAFE_PILOT
-            elif mode == ANTISKID or mode == LOW_SPEED_PASSTHROUGH:
-                if st.wow_cnt == 0:
-                    mode = TOUCHDOWN_WAIT
-                elif mode == ANTISKID and v16 < self._vcut16:
-                    mode = LOW_SPEED_PASSTHROUGH
-                elif mode == LOW_SPEED_PASSTHROUGH and v16 > self._vcut16 + self._vhyst16:
-                    mode = ANTISKID
-                    self._enter(st, lam)
-            else:   # TOUCHDOWN_WAIT, or recovering from FAILSAFE_PILOT
-                if st.wow_cnt >= self._wow_n and (wr_min << 16) >= self._spin16 * v16:
-                    if v16 < self._vcut16:
-                        mode = LOW_SPEED_PASSTHROUGH
-                    else:
-                        mode = ANTISKID
-                        self._enter(st, lam)
-                elif mode == FAILSAFE_PILOT:
-                    mode = TOUCHDOWN_WAIT
+                mode = ANTISKID
+                self._enter(st, lam)
+        else:
+            mode = TOUCHDOWN_WAIT
         st.mode = mode
         if mode == ANTISKID:
             p16 = self._law(st, lam, v16, (ws["Omega1"] + ws["Omega2"]) << (15 - _W_FRAC), pilot16)
@@ -238,16 +265,48 @@ class AbsController:
         return st, out
 
     # ------------------------------------------------------------------ internals
+    def _touchdown(self, st: AbsState, flt_ws: int, flt_ac: int, wow: int, wr_min: int, v16: int) -> int:
+        """Touchdown protection state (st.gnd, 1 = pressure allowed), from what is still valid:
+
+        * AIRCRAFT_SPEED valid: WOW steady for wow_confirm_ms, then the wheels spun up (min w r >=
+          spinup_ratio Vx, seen with a valid WHEEL_SPEED) or touchdown_timeout_ms after the confirmation
+          (wheel speed lost: spin-up cannot be seen). WOW false ends it at once (bounce, take-off).
+        * AIRCRAFT_SPEED lost (WOW and Vx unknown): the state is held (on the ground stays on the ground);
+          not yet on the ground, a rise of the slower wheel by spinup_rise_mps above its lowest speed
+          since then is the touchdown (a wheel is spun up by the runway, never in the air).
+        """
+        if not flt_ac:
+            if wow:
+                if st.wow_cnt < self._wow_n:
+                    st.wow_cnt += 1
+            else:
+                st.wow_cnt = 0
+            if st.wow_cnt >= self._wow_n:
+                if st.td_cnt < self._td_n:
+                    st.td_cnt += 1
+                if st.td_cnt >= self._td_n or (not flt_ws and (wr_min << 16) >= self._spin16 * v16):
+                    st.gnd = 1
+            else:
+                st.td_cnt = 0
+                st.gnd = 0
+            st.w_low = wr_min if not flt_ws else I32_MAX
+        elif not st.gnd and not flt_ws:
+            if wr_min < st.w_low:
+                st.w_low = wr_min
+            elif wr_min - st.w_low >= self._rise16:
+                st.gnd = 1
+        return st.gnd
+
     def _enter(self, st: AbsState, lam16: int) -> None:
         """Start the time-varying reference at the measured slip (so z1(0) = 0 < q_b)."""
-        st.lam_r = clamp(lam16 << 12, 0, self._lam_star28)
+        st.lam_r = clamp(lam16 << 12, 0, st.lam_star)
         st.dlam_r = 0
         st.integ = 0
         st.e_f = 0
 
     def _ref(self, st: AbsState) -> None:
         """Critically damped 2nd-order reference: lam_r'' = wn^2 (lam* - lam_r) - 2 wn lam_r' (Q28)."""
-        acc = (self._wn2_16 * (self._lam_star28 - st.lam_r) - self._2wn16 * st.dlam_r) >> 16   # Q28 /s^2
+        acc = (self._wn2_16 * (st.lam_star - st.lam_r) - self._2wn16 * st.dlam_r) >> 16   # Q28 /s^2
         st.dlam_r = sat32(st.dlam_r + ((acc * self._dt24 + (1 << 23)) >> 24))
         st.lam_r = sat32(st.lam_r + ((st.dlam_r * self._dt24 + (1 << 23)) >> 24))
 
@@ -255,9 +314,9 @@ class AbsController:
         """p* of Eq 17 (kg Q16), with f1 of Eq 8 from the on-board model; Vx cancelled analytically."""
         self._ref(st)
         z1 = lam - ((st.lam_r + (1 << 11)) >> 12)                        # Q16
-        d = self._qb2_32 - z1 * z1                                      # q_b^2 - z1^2, Q32
-        if d < self._dmin32:
-            d = self._dmin32
+        d = st.qb2 - z1 * z1                                            # q_b^2 - z1^2, Q32
+        if d < st.dmin:
+            d = st.dmin
         # on-board model: mu(lambda), N_b (Eq 1), drag (Eq 2)
         lm = clamp(lam, 0, 1 << 16)
         e = exp_q(-((self._c2 * lm) >> 16), 16)
@@ -277,6 +336,8 @@ class AbsController:
         bracket -= (((d * z1) >> 32) * self._k1) >> 16                                  # slip/s Q16
         p_dyn = (((v16 * self._A4) >> 24) * bracket) >> 16
         barrier = ((z1 << 32) + (d >> 1)) // d                                          # z1/(q_b^2 - z1^2), kg Q16
+        if self._inv_bvs24 and v16 < self._bvs16:
+            barrier = (barrier * ((v16 * self._inv_bvs24) >> 24)) >> 16                 # x Vx / v_sched (Q16)
         p, o = _sat_flag(p_f1 + p_dyn - barrier)
         st.ovf += o
         return p
