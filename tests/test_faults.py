@@ -99,6 +99,29 @@ def test_killed_ema_is_detected_by_the_abs_and_the_log_is_complete(tmp_path, abs
 
 
 @pytest.mark.hil
+@pytest.mark.slow
+@pytest.mark.parametrize("message", ["EMA_STATUS", "WHEEL_SPEED", "AIRCRAFT_SPEED", "PRESSURE_CMD"])
+def test_input_lost_in_the_air_no_pressure_before_touchdown_no_lock_after(tmp_path, abs_hil, message):
+    """Issue 10: from 72 m/s the aircraft is airborne until 7.65 s; an input lost 1.0-3.0 s must not put the
+    pilot's 150 kg on the wheels in the air (touchdown protection in every mode, failsafe included)."""
+    from tools.campaign.metrics import read_columns
+
+    faults = tmp_path / "drop.toml"
+    faults.write_text(f'[[faults]]\ntype = "drop"\nmessage = "{message}"\nstart = 1.0\nend = 3.0\n')
+    out = tmp_path / "run"
+    r = abs_hil("run", "--runway", "dry", "--speed", "72", "--duration", "9.5", "--faults", faults, "--out", out,
+                timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["faults_report"][1]["detector"] is not None          # the loss was seen
+    p = read_columns(out / "plant.csv", ["t", "v_x", "slip", "slip2", "p_brake", "wow"])
+    airborne = [pb for pb, w in zip(p["p_brake"], p["wow"]) if w < 0.5]
+    assert len(airborne) > 7000 and max(airborne) <= 1.0
+    after = [max(a, b) for a, b, w, v in zip(p["slip"], p["slip2"], p["wow"], p["v_x"]) if w >= 0.5 and v > 10]
+    assert len(after) > 1500 and max(after) < 0.2                  # slip control after touchdown: no lock
+
+
+@pytest.mark.hil
 def test_spoofed_and_replayed_pressure_commands_never_accepted(tmp_path, abs_hil):
     faults = tmp_path / "spoof.toml"
     faults.write_text('[[faults]]\ntype = "spoof"\nmessage = "PRESSURE_CMD"\nstart = 0.3\n'

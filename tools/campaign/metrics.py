@@ -34,6 +34,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "slip_rms_error": ("-", "RMS of slip - lambda_star while braking"),
     "time_above_lambda_max_s": ("s", "time with slip >= lambda_max while v > 10 m/s"),
     "mu_utilisation": ("-", "mean of mu / mu*(runway at x) while braking (mean of both wheels)"),
+    "airborne_max_pressure_kg": ("kg", "maximum true brake pressure while weight on wheels is false (plant.csv): "
+                                       "touchdown protection; none if the wheels were loaded throughout"),
     "pressure_rms_error_kg": ("kg", "RMS of actual brake pressure (plant) - PRESSURE_CMD (bus)"),
     "pressure_max_error_kg": ("kg", "max |actual - commanded pressure|"),
     "phase_lag_ms": ("ms", "lag of the actual pressure behind the command (cross-correlation peak)"),
@@ -77,7 +79,7 @@ CONSTANTS: dict[str, str] = {
 }
 RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
-            "mu_utilisation"}
+            "mu_utilisation", "airborne_max_pressure_kg"}
 
 
 def names() -> set[str]:
@@ -252,6 +254,8 @@ def _braking_metrics(cfg: RunConfig, p: dict, consts: dict, cache_dir, summary: 
         out["time_above_lambda_max_s"] = tm.time_above(t, slip, lam_m, v, V_MIN_MPS)
         if v_cut is not None:
             out["time_above_lambda_max_active_s"] = tm.time_above(t, slip, lam_m, v, v_cut)
+    airborne = [pb for pb, w in zip(p["p_brake"], p["wow"]) if w < 0.5]
+    out["airborne_max_pressure_kg"] = max(airborne) if airborne else None
     segs = plant_cfg.runway
     mu_norm = [0.5 * (a + b) / segs.segment_at(xx).mu_star for a, b, xx in zip(p["mu"], p["mu2"], x)]
     out["mu_utilisation"] = tm.mu_utilisation(mu_norm, [int(w >= 0.5) for w in p["wow"]], 1.0, v, V_MIN_MPS)

@@ -25,7 +25,7 @@ FAULT_TABLE_METRICS = [
     ("fault_detector", "detected by", "{}"), ("detection_latency_ms", "latency ms", "{:.1f}"),
     ("fault_reaction", "reaction", "{}"), ("fault_max_pressure_kg", "fault max p kg", "{:.1f}"),
     ("fault_max_slip", "fault max slip", "{:.4f}"), ("fault_rejected_by_reason", "rejected by reason", "{}"),
-    ("frames_lost", "lost", "{}"),
+    ("frames_lost", "lost", "{}"), ("airborne_max_pressure_kg", "airborne max p kg", "{:.2f}"),
 ]
 MAX_TRACE_PLOTS = 24
 

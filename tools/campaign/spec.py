@@ -58,6 +58,8 @@ FIELDS: dict[str, tuple[tuple, str]] = {
     "tick_timeout": (NUM, "lockstep: seconds to wait for replies before a missed deadline, > 0"),
     "plant": ((dict,), "plant parameter overrides (plant_sim keys, e.g. m = 700)"),
     "abs_calibration": ((dict,), "overrides of calibration/abs.toml (nested tables)"),
+    "abs_calibration_file": ((str,), "the ABS calibration file the overrides apply to, relative to the repository "
+                                     "(default calibration/abs.toml; calibration/abs-paper.toml: the paper's laws)"),
     "ema_calibration": ((dict,), "overrides of calibration/ema.toml (nested tables)"),
     "criteria": ((list,), "a list of expressions over metrics, e.g. [\"max_slip < lambda_max\"]"),
     "seed": ((int,), "an integer seed (Monte-Carlo dispersions; the plant's noise when the runtime takes it)"),
@@ -69,7 +71,8 @@ DEFAULTS: dict[str, Any] = {
     "mode": "run", "runway": "dry", "speed": 72.0, "duration": None, "max_duration": 120.0, "abs": "blf",
     "ema": "pftsmc-fuzzy", "pilot_kg": 150.0, "signal": "sine", "freq": 2.0, "low": 70.0, "high": 150.0,
     "time_mode": "lockstep", "mil": False, "bus": "private", "tick_timeout": 2.0, "plant": {},
-    "abs_calibration": {}, "ema_calibration": {}, "criteria": [], "seed": 0, "description": "",
+    "abs_calibration": {}, "abs_calibration_file": None, "ema_calibration": {}, "criteria": [], "seed": 0,
+    "description": "",
     "faults": [], "pilot_profile": None,
 }
 CAMPAIGN_KEYS = {"name": (str,), "description": (str,), "workers": (int,)}
@@ -361,7 +364,7 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
     _check_keys(values, FIELDS, where)
     for key, value in values.items():
         types, desc = FIELDS[key]
-        if value is None and key in ("duration", "pilot_profile"):
+        if value is None and key in ("duration", "pilot_profile", "abs_calibration_file"):
             continue
         if isinstance(value, bool) and bool not in types:
             raise _type_error(where, key, value)
@@ -495,23 +498,34 @@ def _check_calibrations(values: Mapping, where: str) -> None:
         make_ema(ema_calibration(values))
     except CalibrationError as exc:
         raise CampaignError(f"{where}: calibration: {exc}") from None
+    except CampaignError as exc:
+        raise CampaignError(f"{where}: {exc}") from None
 
 
 # ----------------------------------------------------------------------------- calibrations of a scenario
-def _base_calibration(node: str) -> dict:
+def _base_calibration(node: str, file: str | None = None) -> dict:
     from tools.nodes.build import CALIBRATION_DIR
 
+    if file is not None:
+        path = Path(file) if Path(file).is_absolute() else CALIBRATION_DIR.parent / file
+        if not path.is_file():
+            raise CampaignError(f"field 'abs_calibration_file' = {file!r}: no such file (paths are relative to the "
+                                f"repository, e.g. \"calibration/abs-paper.toml\")")
+        try:
+            return tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise CampaignError(f"field 'abs_calibration_file' = {file!r}: not valid TOML ({exc})") from None
     path = CALIBRATION_DIR / f"{node}.toml"
     return tomllib.loads(path.read_text()) if path.exists() else {}
 
 
 def abs_calibration(values: Mapping) -> dict:
-    """calibration/abs.toml with the scenario's controller, runway and overrides. A preset the calibration
+    """calibration/abs.toml (or abs_calibration_file) with the scenario's controller, runway and overrides. A preset the calibration
     has no table for gets one from the plant's curve: lambda_ref = its peak, lambda_max = 1.25 lambda_ref
     (the paper's ratios are 0.2/0.161 = 1.24 dry and 0.07/0.054 = 1.30 icy)."""
     from plant_sim.config import make_runway
 
-    cal = _base_calibration("abs")
+    cal = _base_calibration("abs", values.get("abs_calibration_file"))
     first = make_runway(runway_spec(values["runway"])).segments[0]
     cal["variant"] = values["abs"]
     cal["runway"] = first.preset
