@@ -347,6 +347,18 @@ def test_aircraft_speed_lost_on_the_ground_holds_the_ground_state():
         assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT and p_kg(out) == 120.0
 
 
+def test_both_speeds_lost_hold_the_ground_state_from_before_the_loss():
+    both = {"WHEEL_SPEED": False, "AIRCRAFT_SPEED": False}
+    ctl = ctl_for()
+    s, _ = run(ctl, 20, v=50.0, wow=1)                      # on the ground, spun up
+    s, out = ctl.step(s, inp(v=50.0, pilot=110.0, valid=both))
+    assert out["ABS_STATUS"]["Mode"] == FAILSAFE_PILOT and p_kg(out) == 110.0
+    s, _ = run(ctl, 20, v=60.0, wow=0)                      # in the air: nothing to lift the protection
+    for k in range(100):                                    # a wheel spin-up no one can see
+        s, out = ctl.step(s, inp(v=60.0, slip=1.0 - 0.01 * k, pilot=110.0, valid=both))
+        assert out["ABS_STATUS"]["Mode"] == TOUCHDOWN_WAIT and p_kg(out) == 0
+
+
 def test_aircraft_speed_lost_in_the_air_brakes_only_after_a_wheel_spin_up():
     """WOW unknown: a rise of the slower wheel by logic.spinup_rise_mps (5 m/s) is the touchdown. Wheels
     already turning in the air (the paper's pre-spun wheels) never rise, so the brakes stay off."""

@@ -102,7 +102,7 @@ def test_killed_ema_is_detected_by_the_abs_and_the_log_is_complete(tmp_path, abs
 @pytest.mark.slow
 @pytest.mark.parametrize("message", ["EMA_STATUS", "WHEEL_SPEED", "AIRCRAFT_SPEED", "PRESSURE_CMD"])
 def test_input_lost_in_the_air_no_pressure_before_touchdown_no_lock_after(tmp_path, abs_hil, message):
-    """Issue 10: from 72 m/s the aircraft is airborne until 7.65 s; an input lost 1.0-3.0 s must not put the
+    """Issue 10: from 72 m/s the aircraft is airborne until 7.85 s; an input lost 1.0-3.0 s must not put the
     pilot's 150 kg on the wheels in the air (touchdown protection in every mode, failsafe included)."""
     from tools.campaign.metrics import read_columns
 
