@@ -50,7 +50,9 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=20000, help="steps per variant")
     args = ap.parse_args(argv)
     rec_a, rec_e = record()
-    rec_a = rec_a[len(rec_a) * 2 // 3:]  # antiskid part (the wheels carry load below ~56 m/s)
+    # ABS from touchdown on: a controller started later sees the wheels already slipping (not "spun up") and
+    # would wait in TOUCHDOWN_WAIT on the open-loop replay; after 20 ms of WOW it runs ANTISKID
+    rec_a = rec_a[next(k for k, i in enumerate(rec_a) if i["AIRCRAFT_SPEED"]["WeightOnWheels"]):]
     rec_e = rec_e[len(rec_e) * 2 // 3:]
     print(f"{'controller':<22}{'us/step':>10}")
     for v in fa.VARIANTS:
