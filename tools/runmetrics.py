@@ -40,6 +40,7 @@ class BrakingMetrics:
         self.ref, self.act, self.cmd = array("d"), array("d"), array("d")
         self.first_braking: int | None = None
         self.last_braking: int | None = None
+        self.airborne_max_p: float | None = None      # touchdown protection: true pressure without weight on wheels
 
     def _mu_star_at(self, x: float) -> float:
         mu = self._seg_mu[0]
@@ -50,6 +51,8 @@ class BrakingMetrics:
 
     def add(self, row, p_cmd: float, i_cmd: float) -> None:
         t, v = row[_T], row[_VX]
+        if not row[_WOW] and (self.airborne_max_p is None or row[_P] > self.airborne_max_p):
+            self.airborne_max_p = row[_P]
         slip = row[_SLIP] if row[_SLIP] >= row[_SLIP2] else row[_SLIP2]
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
@@ -90,7 +93,8 @@ class BrakingMetrics:
                                                   and self.v_cutout is not None else None),
                "slip_rms_error": (math.sqrt(self.slip_err2 / self.n_braking)
                                   if self.n_braking and self.lambda_star is not None else None),
-               "mu_utilisation": self.mu_norm_sum / self.n_braking if self.n_braking else None}
+               "mu_utilisation": self.mu_norm_sum / self.n_braking if self.n_braking else None,
+               "airborne_max_pressure_kg": self.airborne_max_p}
         if self.first_braking is not None:
             window = slice(self.first_braking, self.last_braking + 1)
             out.update(_tracking(self.ref[window], self.act[window], self.cmd[window], dt, prefix="pressure_"))

@@ -33,6 +33,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "slip_rms_error": ("-", "RMS of slip - lambda_star while braking"),
     "time_above_lambda_max_s": ("s", "time with slip >= lambda_max while v > 10 m/s"),
     "mu_utilisation": ("-", "mean of mu / mu*(runway at x) while braking (mean of both wheels)"),
+    "airborne_max_pressure_kg": ("kg", "maximum true brake pressure while weight on wheels is false (plant.csv): "
+                                       "touchdown protection; none if the wheels were loaded throughout"),
     "pressure_rms_error_kg": ("kg", "RMS of actual brake pressure (plant) - PRESSURE_CMD (bus)"),
     "pressure_max_error_kg": ("kg", "max |actual - commanded pressure|"),
     "phase_lag_ms": ("ms", "lag of the actual pressure behind the command (cross-correlation peak)"),
@@ -79,7 +81,7 @@ CONSTANTS: dict[str, str] = {
 }
 RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
-            "mu_utilisation"}
+            "mu_utilisation", "airborne_max_pressure_kg"}
 
 
 def names() -> set[str]:
@@ -120,7 +122,8 @@ _RUN_METRICS = {"max_slip": "max_slip_above_10ms", "max_slip_active": "max_slip_
                 "time_above_lambda_max_active_s": "time_above_lambda_max_active_s", "slip_rms_error": "slip_rms_error",
                 "mu_utilisation": "mu_utilisation", "pressure_rms_error_kg": "pressure_rms_error_kg",
                 "pressure_max_error_kg": "pressure_max_error_kg", "phase_lag_ms": "phase_lag_ms",
-                "chattering_p_kg": "chattering_p_kg", "chattering_i_a": "chattering_i_a"}
+                "chattering_p_kg": "chattering_p_kg", "chattering_i_a": "chattering_i_a",
+                "airborne_max_pressure_kg": "airborne_max_pressure_kg"}
 # campaign name -> summary.json key of the EMA bench
 _BENCH_METRICS = {"pressure_rms_error_kg": "rms_error_kg", "pressure_max_error_kg": "max_error_kg",
                   "phase_lag_ms": "phase_lag_ms", "chattering_p_kg": "chattering", "chattering_i_a": "chattering_current_a",
