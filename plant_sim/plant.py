@@ -79,6 +79,9 @@ class Plant:
         self.stop_distance: float | None = None
         self._eval()
         # sensors
+        sc = c.sensors
+        self._quants = tuple((ch.res, ch.lo, ch.hi) for ch in (sc.omega, sc.v_x, sc.pressure, sc.motor_current,
+                                                               sc.motor_speed))
         self._rng = random.Random(seed)
         chans = [getattr(c.sensors, nm) for nm in SENSOR_NAMES]
         self._sampled = any(ch.noise_std > 0 or ch.delay > 0 for ch in chans)
@@ -289,7 +292,11 @@ class Plant:
             self._buf[nm].append(val)
 
     def sensors(self) -> Sensors:
-        s = self.cfg.sensors
+        return Sensors(*self.read_sensors())
+
+    def read_sensors(self) -> tuple:
+        """`sensors()` as a plain tuple, for the per-tick path: (omega per wheel, v_x, wow, p_sensor_kg,
+        motor_current_a, motor_speed_rad_s), each quantised to its resolution and clamped to its range."""
         if self._sampled:
             b = self._buf
             om, vx, p, ia, wm = (b["omega"][0], b["v_x"][0], b["pressure"][0], b["motor_current"][0],
@@ -297,21 +304,37 @@ class Plant:
         else:
             e = self.ema
             om, vx, p, ia, wm = self.omega, self.v_x, self.p_brake_kg, e.i, e.w
-        co, cv, cp, ci, cw = s.omega, s.v_x, s.pressure, s.motor_current, s.motor_speed
-        return Sensors(
-            tuple(_quant(w, co.res, co.lo, co.hi) for w in om),
-            _quant(vx, cv.res, cv.lo, cv.hi),
-            self.n_b > self.cfg.wow_threshold,
-            _quant(p, cp.res, cp.lo, cp.hi),
-            _quant(ia, ci.res, ci.lo, ci.hi),
-            _quant(wm, cw.res, cw.lo, cw.hi),
-        )
+        (ro, lo_o, hi_o), (rv, lo_v, hi_v), (rp, lo_p, hi_p), (ri, lo_i, hi_i), (rw, lo_w, hi_w) = self._quants
+        floor = math.floor
+        omega = []
+        for w in om:               # _quant, inline (the same operations, so the same values)
+            if ro > 0.0:
+                w = floor(w / ro + 0.5) * ro
+            omega.append(lo_o if w < lo_o else hi_o if w > hi_o else w)
+        if rv > 0.0:
+            vx = floor(vx / rv + 0.5) * rv
+        if rp > 0.0:
+            p = floor(p / rp + 0.5) * rp
+        if ri > 0.0:
+            ia = floor(ia / ri + 0.5) * ri
+        if rw > 0.0:
+            wm = floor(wm / rw + 0.5) * rw
+        return (tuple(omega), lo_v if vx < lo_v else hi_v if vx > hi_v else vx, self.n_b > self.cfg.wow_threshold,
+                lo_p if p < lo_p else hi_p if p > hi_p else p, lo_i if ia < lo_i else hi_i if ia > hi_i else ia,
+                lo_w if wm < lo_w else hi_w if wm > hi_w else wm)
 
     # ---------------------------------------------------------------- truth
     def truth_row(self) -> tuple:
         """Truth values in the order of CSV_COLUMNS (wheel 2 columns repeat wheel 1 when n = 1)."""
         k2 = 1 if self.n > 1 else 0
         e = self.ema
-        return (self.t, self.v_x, self.omega[0], self.slip[0], self.mu[0], self.n_b, self.p_brake_kg, self.x,
-                self.omega[k2], self.slip[k2], self.mu[k2], self.n_f, self.t_b, e.i, e.w, e.x_ema,
-                e.u_a if not self._mode_direct else 0.0, int(self.n_b > self.cfg.wow_threshold))
+        cfg = self.cfg
+        if self._mode_direct:
+            p, u_a = self._p_direct, 0.0
+        else:
+            f = e.y - e.y_c                       # p_brake_kg, inline: EMA clamp force over g
+            p, u_a = (f if f > 0.0 else 0.0) / cfg.g, e.u_a
+        omega, slip, mu, nb = self.omega, self.slip, self.mu, self.n_b
+        return (self.t, self.v_x, omega[0], slip[0], mu[0], nb, p, self.x,
+                omega[k2], slip[k2], mu[k2], self.n_f, self._kb_si * p, e.i, e.w, e.y / cfg.c_b,
+                u_a, int(nb > cfg.wow_threshold))

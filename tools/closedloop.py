@@ -82,8 +82,9 @@ def _run(cfg, inproc, probe):
 
 
 def _signal(plant, message: str, signal: str) -> float:
-    """A signal as the plant's bus monitor last accepted it (0 before the first frame), physical units."""
-    return plant.validator.current(message)[signal] * plant.validator.by_name[message].codec.scales[signal]
+    """A signal as the bench's bus monitor last accepted it (0 before the first frame), physical units."""
+    rx = plant.recorder.tap.rx
+    return rx.values(message)[signal] * rx.by_name[message].codec.scales[signal]
 
 
 def simulate(runway: str = "dry", v0: float = 72.0, abs_variant: str = "blf", ema_variant: str = "pftsmc-fuzzy",
@@ -117,7 +118,7 @@ def simulate(runway: str = "dry", v0: float = 72.0, abs_variant: str = "blf", em
             tr[c].append(row[i])
         tr["p_cmd"].append(_signal(plant, "PRESSURE_CMD", "PressureCmd"))
         tr["pilot"].append(_signal(plant, "PILOT_BRAKE", "PilotDemand"))
-        tr["mode"].append(plant.validator.current("ABS_STATUS")["Mode"])
+        tr["mode"].append(plant.recorder.tap.rx.values("ABS_STATUS")["Mode"])
         tr["slip_meas"].append(_signal(plant, "ABS_STATUS", "Slip"))
         tr["slip_ref"].append(_signal(plant, "ABS_STATUS", "SlipRef"))
         tr["i_cmd"].append(_signal(plant, "MOTOR_CMD", "CurrentCmd"))

@@ -261,8 +261,6 @@ class MessageRx:
     length: int = 0                                     # the codec's, read per frame
     e2e: bool = False
     secured: tuple | None = None                        # (kind, SecuredPdu) when SecOC-secured
-    lazy: bool = False                                  # keep the accepted bytes only (decoded by whoever reads them)
-    data: bytes = b""                                   # the last accepted frame's payload
     last_counter: int | None = None
     last_ok_tick: int | None = None
     values: dict = field(default_factory=dict)
@@ -270,7 +268,6 @@ class MessageRx:
     rejected: dict = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
     window_ticks: int = 0                               # freshness: valid this long after the last good frame
     cycle_ticks: int = 1                                # E2E windows: one per DBC cycle
-    reported: bool = True                               # counted in the node's frames_rejected (else: monitored)
     # E2E state machine (when configured)
     state: str = E2E_INIT
     base_tick: int | None = None
@@ -291,50 +288,30 @@ class RxValidator:
     machine is VALID."""
 
     def __init__(self, db: BusDatabase, node: str | tuple[str, ...], freshness_cycles: int = 3,
-                 e2e: "E2EConfig | None" = None, secoc=None, report: tuple[str, ...] | None = None,
-                 lazy: set[str] | frozenset = frozenset()) -> None:
+                 e2e: "E2EConfig | None" = None, secoc=None) -> None:
         self.db = db
         self.nodes = (node,) if isinstance(node, str) else tuple(node)
         self.freshness_cycles = freshness_cycles
         self.e2e = e2e
         self.secoc = secoc
-        # `report`: the nodes whose messages count in frames_rejected (default: all of `node`); the others are
-        # checked as a bus monitor does and counted in monitor_rejected.
-        reported = set(self.nodes if report is None else report)
         # Before a message's first good frame its values read as raw 0 (and it is not valid).
         self.rx = {c.frame_id: MessageRx(c, values={s.name: 0 for s in c.message.signals},
                                          window_ticks=max(1, c.period_ticks) * freshness_cycles,
-                                         cycle_ticks=max(1, c.period_ticks),
-                                         reported=bool(reported & set(c.receivers)))
+                                         cycle_ticks=max(1, c.period_ticks))
                    for n in self.nodes for c in db.received_by(n)}
         self.by_name = {e.codec.name: e for e in self.rx.values()}
         self.known = db.by_id
         self.unknown_ids = 0
         self.error_frames = 0
         self.frames_rejected = 0
-        self.monitor_rejected = 0
         # frame id -> (kind, SecuredPdu): kind "in_frame" | "authentic" | "carrier"
         self._secured = secoc.secured_ids() if secoc is not None else {}
-        # `lazy`: messages only monitored (a bus monitor checks them but acts on none of their values): their
-        # accepted bytes are kept and decoded by whoever reads them (`current`), off the receive path
         for fid, entry in self.rx.items():
             entry.length, entry.e2e, entry.secured = entry.codec.length, entry.codec.e2e, self._secured.get(fid)
-            entry.lazy = entry.codec.name in lazy
 
     def reject(self, entry: MessageRx, reason: str) -> None:
         entry.rejected[reason] += 1
-        if entry.reported:
-            self.frames_rejected += 1
-        else:
-            self.monitor_rejected += 1
-
-    def record_sent(self, fid: int, data: bytes, tick: int) -> None:
-        """A frame this node sent itself, intact by construction: its values and counter, without the checks."""
-        entry = self.rx.get(fid)
-        if entry is not None:
-            if entry.e2e:
-                entry.last_counter = data[1] & 0xF
-            self.commit(entry, data, tick)
+        self.frames_rejected += 1
 
     def counter_reason(self, entry: MessageRx, data: bytes) -> str | None:
         counter = data[1] & 0xF
@@ -349,9 +326,7 @@ class RxValidator:
         return None
 
     def commit(self, entry: MessageRx, data: bytes, tick: int) -> MessageRx:
-        entry.data = data
-        if not entry.lazy:
-            entry.codec.decode_into(data, entry.values)
+        entry.codec.decode_into(data, entry.values)
         entry.last_ok_tick = tick
         entry.accepted += 1
         if self.e2e is not None:
@@ -399,16 +374,15 @@ class RxValidator:
                 return None
         elif entry.secured is not None:
             return self.secoc.accept(self, entry, data, tick, *entry.secured)
-        entry.data = data
-        if not entry.lazy:
-            entry.codec.decode_into(data, entry.values)
+        entry.codec.decode_into(data, entry.values)
         entry.last_ok_tick = tick
         entry.accepted += 1
         if self.e2e is not None:
             self._e2e_commit(entry, tick)
         return entry
 
-    def _run_state_machine(self, entry: MessageRx, tick: int) -> None:
+    def run_state_machine(self, entry: MessageRx, tick: int) -> None:
+        """Close the E2E windows (message cycles) completed by `tick`, moving the state machine on."""
         cfg = self.e2e
         if entry.base_tick is None:
             return
@@ -441,7 +415,7 @@ class RxValidator:
             return False
         if self.e2e is not None:
             if (tick - entry.base_tick) // entry.cycle_ticks > entry.next_window:   # a cycle has completed
-                self._run_state_machine(entry, tick)
+                self.run_state_machine(entry, tick)
             if entry.state != E2E_VALID:
                 return False
         return tick - last <= entry.window_ticks
@@ -464,22 +438,11 @@ class RxValidator:
     def values(self, name: str) -> dict:
         return self.by_name[name].values
 
-    def current(self, name: str) -> dict:
-        """The raw values of a message's last accepted frame (decoded now for a lazy message)."""
-        entry = self.by_name[name]
-        if entry.lazy and entry.accepted:
-            entry.codec.decode_into(entry.data, entry.values)
-        return entry.values
-
-    def rejected_by_reason(self, monitored: bool = False) -> dict:
-        """Rejections by reason: of the reported messages (with unknown ids and error frames), or with
-        `monitored` of the others."""
+    def rejected_by_reason(self) -> dict:
         total = dict.fromkeys(REJECT_REASONS, 0)
-        if not monitored:
-            total["unknown_id"] = self.unknown_ids
-            total["flags"] += self.error_frames
+        total["unknown_id"] = self.unknown_ids
+        total["flags"] += self.error_frames
         for entry in self.rx.values():
-            if entry.reported != monitored:
-                for reason, count in entry.rejected.items():
-                    total[reason] += count
+            for reason, count in entry.rejected.items():
+                total[reason] += count
         return total

@@ -222,13 +222,13 @@ def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str
         from tools.nodes.writer import RecorderPipe
 
         recorder = RecorderPipe({"dbc": str(db.path), "log_path": out / cfg.log_name, "signals_path": out / "signals.csv",
-                                 "truth_path": out / "plant.csv", "log_channels": log_channels, "metrics": metrics,
-                                 "busload": True, "dt": 0.001})
+                                 "truth_path": out / "plant.csv", "log_channels": log_channels, "secoc_keys": keys,
+                                 "metrics": metrics, "busload": True, "dt": 0.001})
     elif files:
-        recorder = RunRecorder(db, out / cfg.log_name, out / "signals.csv", out / "plant.csv", log_channels,
+        recorder = RunRecorder(db, out / cfg.log_name, out / "signals.csv", out / "plant.csv", log_channels, keys,
                                metrics=metrics, busload=True)
     else:
-        recorder = RunRecorder(db, None, None, None, log_channels, metrics=metrics, busload=False)
+        recorder = RunRecorder(db, None, None, None, log_channels, keys, metrics=metrics, busload=False)
     return PlantNode(db, plant, pilot, expected, senders, recorder, ema_only=ema_only,
                      stop_at_standstill=not ema_only, duration=cfg.duration, max_duration=cfg.max_duration,
                      faults=cfg.faults, seed=cfg.seed, secoc_keys=keys,

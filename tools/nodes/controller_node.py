@@ -1,7 +1,7 @@
 """A controller ECU on the bus: receive checks, a cyclic executive, E2E-protected transmission."""
 from __future__ import annotations
 
-from tools.frames import TICK_MESSAGES, BusDatabase, Frame, RxValidator
+from tools.frames import E2E_VALID, TICK_MESSAGES, BusDatabase, Frame, RxValidator
 
 Outgoing = tuple[str, int, bytes]  # (bus, arbitration id, data)
 MAX_DEFERRED = 256                 # frames held back while a tick has reached only some buses
@@ -165,10 +165,21 @@ class ControllerNode(BusNode):
                     raise PlannedFault(f["type"], tick, index)
         self.current_tick = tick
         if tick % self.period_ticks == 0:
-            entry_valid = self.validator.entry_valid
+            validator = self.validator
+            e2e = validator.e2e is not None
             valid = self._valid
-            for name, entry in self._rx_entries:
-                valid[name] = entry_valid(entry, tick)
+            for name, entry in self._rx_entries:      # RxValidator.entry_valid, inline
+                last = entry.last_ok_tick
+                if last is None:
+                    valid[name] = False
+                    continue
+                if e2e:
+                    if (tick - entry.base_tick) // entry.cycle_ticks > entry.next_window:
+                        validator.run_state_machine(entry, tick)
+                    if entry.state != E2E_VALID:
+                        valid[name] = False
+                        continue
+                valid[name] = tick - last <= entry.window_ticks
             self.state, outputs = self.controller.step(self.state, self._inputs)
             self.outputs.update(outputs)
             self.ticks_run += 1

@@ -268,7 +268,7 @@ def run_plant_realtime(plant, link, should_exit=lambda: False, stats: dict | Non
                 plant.deadline_misses += 1
             wall = wall0 + (deadline - start) + late
             plant.flush_replies(wall)
-            link.send(plant.begin_tick(tick, wall))
+            link.send(plant.begin_tick(tick))
             plant.end_tick_realtime(tick, wall)
             if plant.stop_sent:
                 receive_until(link, time.monotonic() + 0.05, plant.on_frames)   # the nodes' last answers

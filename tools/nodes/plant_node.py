@@ -14,12 +14,13 @@ two runs of a scenario give the same file byte for byte.
 """
 from __future__ import annotations
 
+import math
+
 from tools.frames import BASE_PERIOD_MS, TICK_MESSAGES, BusDatabase, Frame, RxValidator
 
 Outgoing = tuple[str, int, bytes]
 DT = BASE_PERIOD_MS / 1000.0
 LOST_AFTER_MISSES = 3          # consecutive missed deadlines after which the plant stops waiting for a node
-MONITORED = ("ABS", "EMA", "PLANT", "MOTOR_DRIVE")
 
 
 def _frame_id(frame: Frame) -> int:
@@ -39,20 +40,19 @@ class PlantNode:
         self.pilot = pilot
         self.actuator = actuator                   # "ema": MOTOR_CMD drives the motor; "ideal": PRESSURE_CMD at the brake
         roles = ("MOTOR_DRIVE", "PLANT") + (("EMA",) if actuator == "ideal" else ())
-        # The plant is also the bench's bus monitor: it checks every message of both buses (signals.csv shows
-        # what passes), but counts as its own rejections only those of the messages it receives.
-        monitor_secoc = None
-        if secoc_keys is not None:
-            from tools.secoc import SecocRx, secured_pdus
+        secoc_rx = None
+        if secoc_keys is not None and actuator == "ideal":       # the ideal actuator takes PRESSURE_CMD itself
+            from tools.secoc import SecocRx
 
-            monitor_secoc = SecocRx(db, secoc_keys, list(secured_pdus(db)))
-        acted_on = {"PRESSURE_CMD"} if actuator == "ideal" else {"MOTOR_CMD"}
-        self.validator = RxValidator(db, MONITORED, secoc=monitor_secoc, report=roles,
-                                     lazy={c.name for c in db.by_id.values()} - acted_on)
+            secoc_rx = SecocRx(db, secoc_keys, ["PRESSURE_CMD"])
+        self.validator = RxValidator(db, roles, secoc=secoc_rx)
         self.expected = [db[n] for n in expected]
         self.sender_of = senders                   # message name -> node name (for deadline reports)
         self.expected_counter = {c.frame_id: 0 for c in self.expected}
-        self._expected_plan = [(c, c.frame_id, c.period_ticks, senders[c.name]) for c in self.expected]
+        # the replies due at tick k, per k modulo the cycles' common multiple: (frame id, name, sender)
+        cycle = math.lcm(*(c.period_ticks for c in self.expected if c.period_ticks)) if self.expected else 1
+        self._due = [[(c.frame_id, c.name, senders[c.name]) for c in self.expected
+                      if c.period_ticks and k % c.period_ticks == 0] for k in range(cycle)]
         tx = db.sent_by("PLANT") + db.sent_by("MOTOR_DRIVE")
         if ema_only:
             tx = [c for c in tx if c.name in ("MOTOR_FB",) or c.name in TICK_MESSAGES.values()]
@@ -79,11 +79,6 @@ class PlantNode:
         self.u_supply_nominal = getattr(getattr(plant, "cfg", None), "U_supply", None)
         self.linger_s = linger_s
         self.recorder = recorder
-        from tools.nodes.recorder import signal_codecs
-
-        # the recorder's row of tick k: the payloads accepted anew since the last row, by signals.csv slot
-        self._row_entries = [self.validator.rx[c.frame_id] for c in signal_codecs(db)]
-        self._row_seen = [0] * len(self._row_entries)
         self._pending: list = []
         self.duration = duration
         self.max_duration = max_duration
@@ -107,6 +102,8 @@ class PlantNode:
         self._current_scale = self.motor_cmd.scales["CurrentCmd"]
         self.last_truth: tuple | None = None
         self._values = {"WHEEL_SPEED": {}, "AIRCRAFT_SPEED": {}, "PILOT_BRAKE": {}, "MOTOR_FB": {}}
+        self._ws_values, self._ac_values, self._pb_values, self._fb_values = (
+            self._values[n] for n in ("WHEEL_SPEED", "AIRCRAFT_SPEED", "PILOT_BRAKE", "MOTOR_FB"))
 
     # --- one tick -----------------------------------------------------------------------------
     def should_stop(self) -> bool:
@@ -119,25 +116,23 @@ class PlantNode:
 
     def sensor_values(self, tick: int) -> dict:
         """Physical values of the sensor frames at this tick (sensor faults applied), by message and signal."""
-        s = self.plant.sensors()
+        om, v_x, wow, p_kg, i_a, w_m = self.plant.read_sensors()
         v = self._values
-        om = s.omega
-        v["WHEEL_SPEED"]["Omega1"] = om[0]
-        v["WHEEL_SPEED"]["Omega2"] = om[1] if len(om) > 1 else om[0]
-        v["AIRCRAFT_SPEED"]["Vx"] = s.v_x
-        v["AIRCRAFT_SPEED"]["WeightOnWheels"] = 1 if s.wow else 0
-        v["PILOT_BRAKE"]["PilotDemand"] = self.pilot(self.plant.t)
-        fb = v["MOTOR_FB"]
-        fb["MotorCurrent"] = s.motor_current_a
-        fb["MotorSpeed"] = s.motor_speed_rad_s
-        fb["PressureSensor"] = s.p_sensor_kg
+        ws, ac, fb = self._ws_values, self._ac_values, self._fb_values
+        ws["Omega1"] = om[0]
+        ws["Omega2"] = om[1] if len(om) > 1 else om[0]
+        ac["Vx"] = v_x
+        ac["WeightOnWheels"] = 1 if wow else 0
+        self._pb_values["PilotDemand"] = self.pilot(self.plant.t)
+        fb["MotorCurrent"] = i_a
+        fb["MotorSpeed"] = w_m
+        fb["PressureSensor"] = p_kg
         if self.sensor_faults:
             v = self.sensor_faults.apply(tick, {k: dict(d) for k, d in v.items()})
         return v
 
-    def begin_tick(self, tick: int, t_row: float | None = None) -> list[Outgoing]:
-        """The frames of tick k (sensors due, then the tick frames); takes tick k's signals row (at t_row, default
-        simulated time k·dt)."""
+    def begin_tick(self, tick: int) -> list[Outgoing]:
+        """The frames of tick k: the sensor frames due, then the tick frames."""
         stop = self.should_stop()
         self.stop_sent = stop
         values = self.sensor_values(tick)
@@ -160,28 +155,13 @@ class PlantNode:
             sent[name] = data
             out.append((codec.bus, codec.frame_id, data))
             counters[name] = (counter + 1) & 0xF
-        validator = self.validator
         if self.injector:
             out = self.injector.apply(tick, out)
             if stop:
                 out.extend(self.injector.flush())
-            for bus, fid, data in out:            # what goes out may be corrupted: the monitor checks it
-                validator.accept(Frame(fid, data, len(data), bus), tick)
-        else:
-            for _bus, fid, data in out:
-                validator.record_sent(fid, data, tick)
         tick_data = (tick & 0xFFFFFFFF).to_bytes(4, "little") + bytes([1 if stop else 0])
         for codec in self.tick_tx:
             out.append((codec.bus, codec.frame_id, tick_data))
-        if self.recorder is not None:
-            changed = []
-            seen = self._row_seen
-            for i, entry in enumerate(self._row_entries):
-                n = entry.accepted
-                if n != seen[i]:
-                    seen[i] = n
-                    changed.append((i, entry.data))
-            self.recorder.row(tick, tick * DT if t_row is None else t_row, changed)
         self.arrived = set()
         self.replies = []
         self.own = out
@@ -211,28 +191,28 @@ class PlantNode:
 
     def missing(self, tick: int) -> list[str]:
         arrived, lost = self.arrived, self.lost_nodes
-        return [c.name for c, fid, period, sender in self._expected_plan
-                if period and tick % period == 0 and fid not in arrived and sender not in lost]
+        return [name for fid, name, sender in self._due[tick % len(self._due)]
+                if fid not in arrived and sender not in lost]
 
     def end_tick(self, tick: int) -> None:
+        due = self._due[tick % len(self._due)]
         late = self.missing(tick)
         if late:
             self.deadline_misses += 1
             late_nodes = {self.sender_of[name] for name in late}
-        else:
-            late_nodes = ()
-        due_nodes = {sender for _c, _fid, period, sender in self._expected_plan if period and tick % period == 0}
-        for node in due_nodes:
-            if node in late_nodes:
+            for node in late_nodes:
                 self.missed_by[node] = self.missed_by.get(node, 0) + 1
                 self.consecutive_misses[node] = self.consecutive_misses.get(node, 0) + 1
                 if self.consecutive_misses[node] >= LOST_AFTER_MISSES:
                     self.lost_nodes.add(node)
-            else:
-                self.consecutive_misses[node] = 0
-        for _c, fid, period, _sender in self._expected_plan:
-            if period and tick % period == 0:
-                self.expected_counter[fid] = (self.expected_counter[fid] + 1) & 0xF
+        else:
+            late_nodes = ()
+        consecutive = self.consecutive_misses
+        counters = self.expected_counter
+        for fid, _name, sender in due:
+            if sender not in late_nodes and consecutive.get(sender):
+                consecutive[sender] = 0
+            counters[fid] = (counters[fid] + 1) & 0xF
         if self.recorder is not None:
             replies = self.replies
             if len(replies) > 1:
@@ -326,9 +306,6 @@ class PlantNode:
             "frames_rx": self.frames_rx,
             "frames_rejected": self.validator.frames_rejected,
             "rejected_by_reason": self.validator.rejected_by_reason(),
-            "monitor_rejected": self.validator.monitor_rejected,
-            "monitor_rejected_by_reason": {k: v for k, v in self.validator.rejected_by_reason(monitored=True).items()
-                                           if v},
             "ticks": self.ticks,
             "sim_time_s": round(self.plant.t, 6),
             "deadline_misses": self.deadline_misses,
@@ -342,7 +319,7 @@ class PlantNode:
             "faults": {**(self.injector.stats() if self.injector else {}),
                        "sensor_first_tick": self.sensor_faults.stats()["first_tick"]},
         }
-        for key in ("metrics", "bus_load"):
+        for key in ("metrics", "bus_load", "monitor_rejected", "monitor_rejected_by_reason"):
             if key in rec:
                 out[key] = rec[key]
         return out

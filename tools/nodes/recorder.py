@@ -1,27 +1,27 @@
-"""The bench's recorder in the plant node: the run's outputs written while it runs.
+"""The bench's recorder: the run's outputs written while it runs, from the frames as bus.log has them.
 
 - ``bus.log``: every frame, in lockstep at simulated time (the plant's frames of tick k at k·dt, the replies at
   k·dt + dt/2 in arbitration order), in real time in arrival order with bus timestamps;
-- ``signals.csv``: one row per tick, taken when the plant sends tick k: the latest physical value of every
-  signal as the plant's checking receiver (DLC, E2E CRC and counter, SecOC MAC and freshness, every message of
-  both buses) has accepted it, i.e. the plant's own frames of tick k and every answer up to tick k-1, the
-  order of bus.log; injected, corrupted, spoofed or replayed frames stay in bus.log but never reach
-  signals.csv;
+- ``signals.csv``: one row per brake-bus tick frame: the latest physical value of every signal a checking
+  receiver (DLC, E2E CRC and counter, SecOC MAC and freshness, every message of both buses: the bench's bus
+  monitor) has accepted so far, in log order; injected, corrupted, spoofed or replayed frames stay in bus.log
+  but never reach signals.csv;
 - ``plant.csv``: the truth row of every tick;
 - the run's metrics (tools/runmetrics.py): each tick's truth row with the commands of the same tick's row;
 - the measured bus load (exact bit stuffing, tools/busload.py), per bus.
 
-The plant hands over the payloads of the messages accepted anew since the last row; everything else (decoding,
-text, metrics, bit stuffing) happens in `drain`, in a process of its own when files are written
-(tools/nodes/writer.py), so it runs beside the loop instead of in it.
+The plant node hands over each tick's frames and truth row; everything else (checking, decoding, text,
+metrics, bit stuffing) happens in `drain`: beside an in-process run in a process of its own
+(tools/nodes/writer.py), in the plant node's process after it has sent the next tick otherwise.
 """
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
-from tools.frames import TICK_MESSAGES, BusDatabase, Frame
+from tools.frames import TICK_MESSAGES, BusDatabase, Frame, RxValidator
 
+ALL_RECEIVERS = ("ABS", "EMA", "PLANT", "MOTOR_DRIVE")
 CSV_FLUSH_ROWS = 500
 
 
@@ -37,17 +37,65 @@ def _segment_format(codec):
     return namespace["fmt"]
 
 
-def signal_codecs(db: BusDatabase) -> list:
-    """The messages of signals.csv, in column order (by frame id; the tick frames carry no signal)."""
-    return [c for c in sorted(db.by_id.values(), key=lambda c: c.frame_id) if c.name not in TICK_MESSAGES.values()]
+class SignalTap:
+    """The bus monitor: a checking receiver of every message on both buses, kept as the signals.csv columns."""
+
+    def __init__(self, db: BusDatabase, secoc_keys: dict | None) -> None:
+        secoc = None
+        carriers: dict[int, int] = {}
+        if secoc_keys is not None:
+            from tools.secoc import SecocRx, secured_pdus
+
+            pdus = secured_pdus(db)
+            secoc = SecocRx(db, secoc_keys, list(pdus))
+            carriers = {p.carrier.frame_id: p.authentic.frame_id for p in pdus.values() if not p.in_frame}
+        self.rx = RxValidator(db, ALL_RECEIVERS, secoc=secoc)
+        self.codecs = [c for c in sorted(db.by_id.values(), key=lambda c: c.frame_id)
+                       if c.name not in TICK_MESSAGES.values()]
+        self.columns = [f"{c.name}.{s}" for c in self.codecs for s in c.signal_names + ("Counter",) * c.e2e]
+        self._slot = {c.frame_id: i for i, c in enumerate(self.codecs)}
+        self._formats = [_segment_format(c) for c in self.codecs]
+        self._entries = [self.rx.rx[c.frame_id] for c in self.codecs]
+        self.segments = [",".join([""] * (len(c.signal_names) + c.e2e)) for c in self.codecs]
+        self._dirty: set[int] = set()
+        self._also = carriers            # a collection's MAC frame also commits its authentic frame
+        self.brake_tick_id = db[TICK_MESSAGES["brake"]].frame_id
+        self.tick = 0
+
+    def feed(self, frame: Frame) -> bool:
+        """One frame in log order; True if it is the brake bus's tick frame (a signals.csv row is due)."""
+        fid = frame[0]
+        if fid == self.brake_tick_id and not frame[5] and len(frame[1]) >= 4:
+            self.tick = int.from_bytes(frame[1][:4], "little")
+            return True
+        slot = self._slot.get(fid)
+        if slot is not None and self.rx.accept(frame, self.tick) is not None:
+            self._dirty.add(slot)
+            other = self._also.get(fid)
+            if other is not None:
+                self._dirty.add(self._slot[other])
+        return False
+
+    def line(self, t: float) -> str:
+        """The signals.csv row as of now."""
+        if self._dirty:
+            segments, formats, entries = self.segments, self._formats, self._entries
+            for i in self._dirty:
+                segments[i] = formats[i](entries[i].values)
+            self._dirty.clear()
+        return f"{t:.6f},{self.tick}," + ",".join(self.segments) + "\n"
+
+    def physical(self, message: str, signal: str) -> float:
+        """Latest accepted value of a signal (nan before the first)."""
+        entry = self.rx.by_name.get(message)
+        if entry is None or not entry.accepted:
+            return math.nan
+        return entry.values[signal] * entry.codec.scales[signal]
 
 
 class RunRecorder:
-    """The outputs of one run from what the plant node hands over: rows as (slot, payload) of the messages that
-    changed (slots: `signal_codecs` order), truth rows, and the frames of each tick."""
-
     def __init__(self, db: BusDatabase, log_path: Path | None, signals_path: Path | None, truth_path: Path | None,
-                 log_channels: dict[str, str], metrics=None, busload: bool = True) -> None:
+                 log_channels: dict[str, str], secoc_keys: dict | None, metrics=None, busload: bool = True) -> None:
         from plant_sim import CSV_COLUMNS
 
         if log_path is not None:
@@ -57,25 +105,20 @@ class RunRecorder:
         else:
             self.log = None
         self.channels = log_channels
+        self.tap = SignalTap(db, secoc_keys)
         self.metrics = metrics
         self.rows = 0
-        self.codecs = signal_codecs(db)
-        self.columns = [f"{c.name}.{s}" for c in self.codecs for s in c.signal_names + ("Counter",) * c.e2e]
-        self._formats = [_segment_format(c) for c in self.codecs]
-        self._segments = [",".join([""] * (len(c.signal_names) + c.e2e)) for c in self.codecs]
-        self._latest: list[dict | None] = [None] * len(self.codecs)       # values as of the last row drained
-        self._slot = {c.name: i for i, c in enumerate(self.codecs)}
         self._signals = open(signals_path, "w", buffering=1 << 16) if signals_path is not None else None
         if self._signals is not None:
-            self._signals.write(",".join(["t", "tick"] + self.columns) + "\n")
+            self._signals.write(",".join(["t", "tick"] + self.tap.columns) + "\n")
         self._truth = open(truth_path, "w", buffering=1 << 16) if truth_path is not None else None
         if self._truth is not None:
             self._truth.write(",".join(CSV_COLUMNS) + "\n")
             # Time to the microsecond, the rest to 9 significant digits (far below sensor resolution)
             self._truth_format = ",".join(["%.6f"] + ["%.9g"] * (len(CSV_COLUMNS) - 1)) + "\n"
-        self._truth_rows: dict[int, tuple] = {}     # tick -> truth row, until its signals row is drained
-        self._row_queue: list[tuple] = []           # (tick, t, changed buffers) not yet drained
-        self._log_queue: list[tuple] = []
+        self._truth_rows: dict[int, tuple] = {}     # tick -> truth row, until its signals row is taken
+        self._rows: list[tuple] = []                # (tick, p_cmd, i_cmd) of signals rows awaiting their truth row
+        self._ticks: list[tuple] = []               # lockstep ticks not yet drained
         self._truth_lines: list[str] = []
         self._csv_lines: list[str] = []
         self.load = None
@@ -84,75 +127,72 @@ class RunRecorder:
 
             self.load = LoadMeter()
 
-    def row(self, tick: int, t: float, changed: list) -> None:
-        """Tick k's signals row: (slot, payload) of each message accepted anew since the last row."""
-        self._row_queue.append((tick, t, changed))
-
+    # ---- inputs (cheap: the plant's tick) ----------------------------------------------------
     def truth(self, tick: int, row: tuple) -> None:
         self._truth_rows[tick] = row
 
     def lockstep_tick(self, tick: int, t_own: float, own, t_replies: float, replies) -> None:
-        """A finished lockstep tick for bus.log: the plant's frames (bus, id, data) at t_own, then the replies
-        (sorted) at t_replies."""
-        self._log_queue.append((t_own, own, t_replies, replies))
+        """A finished lockstep tick: the plant's frames (bus, id, data) at t_own, then the replies (sorted)."""
+        self._ticks.append((t_own, own, t_replies, replies))
 
     def frames(self, frames, stamps, own: bool) -> None:
-        """Real time: frames for bus.log in arrival order with their timestamps (own: sent by the plant)."""
-        log, load, channels = self.log, self.load, self.channels
+        """Real time: frames in log order with their timestamps (own: sent by the plant)."""
+        log, load, channels, feed = self.log, self.load, self.channels, self.tap.feed
         for frame, t in zip(frames, stamps):
             if log is not None:
                 log.write(frame, channels.get(frame.bus, frame.bus), t, is_rx=not own)
             if load is not None:
                 load.add_frame(frame.bus, frame.arbitration_id, frame.data, frame.is_extended, frame.is_remote, t)
+            if feed(frame):
+                self._row(t)
+        self._pair()
 
     # ---- the deferred part ------------------------------------------------------------------
     def drain(self) -> None:
         """Write what the ticks so far have left: log lines, signals rows, truth rows, metrics, bus load."""
-        if self._log_queue:
-            log, load, channels = self.log, self.load, self.channels
-            for t_own, own, t_replies, replies in self._log_queue:
+        if self._ticks:
+            log, load, channels, feed = self.log, self.load, self.channels, self.tap.feed
+            new_frame = tuple.__new__
+            for t_own, own, t_replies, replies in self._ticks:
                 if log is not None:
                     log.write_tick(t_own, own, t_replies, replies, channels)
                 if load is not None:
                     load.add_tick(t_own, own, t_replies, replies)
-            self._log_queue.clear()
-        rows = self._row_queue
-        done = 0
-        for tick, t, changed in rows:
-            row = self._truth_rows.pop(tick, None)
-            if row is None:
-                break                                # this tick's truth row is not in yet
-            done += 1
-            self._take_row(tick, t, changed, row)
-        if done:
-            del rows[:done]
+                for bus, fid, data in own:
+                    if feed(new_frame(Frame, (fid, data, len(data), bus, 0.0, False, False, False))):
+                        self._row(t_own)
+                for frame in replies:
+                    if feed(frame):
+                        self._row(t_replies)
+            self._ticks.clear()
+        self._pair()
         if len(self._truth_lines) >= CSV_FLUSH_ROWS:
             self._flush()
 
-    def _take_row(self, tick: int, t: float, changed, truth_row) -> None:
-        latest, segments, formats, codecs = self._latest, self._segments, self._formats, self.codecs
-        for i, data in changed:
-            values = latest[i]
-            if values is None:
-                values = latest[i] = {}
-            codecs[i].decode_into(data, values)
-            segments[i] = formats[i](values)
+    def _row(self, t: float) -> None:
+        tap = self.tap
+        line = tap.line(t)
         if self._signals is not None:
-            self._csv_lines.append(f"{t:.6f},{tick}," + ",".join(segments) + "\n")
+            self._csv_lines.append(line)
         self.rows += 1
-        if self._truth is not None:
-            self._truth_lines.append(self._truth_format % truth_row)
-        if self.metrics is not None:
-            self.metrics.add(truth_row, self.physical("PRESSURE_CMD", "PressureCmd"),
-                             self.physical("MOTOR_CMD", "CurrentCmd"))
+        self._rows.append((tap.tick, tap.physical("PRESSURE_CMD", "PressureCmd"),
+                           tap.physical("MOTOR_CMD", "CurrentCmd")))
 
-    def physical(self, message: str, signal: str) -> float:
-        """A signal's value in the row being taken (nan before its message's first accepted frame)."""
-        i = self._slot[message]
-        values = self._latest[i]
-        if values is None:
-            return math.nan
-        return values[signal] * self.codecs[i].scales[signal]
+    def _pair(self) -> None:
+        """Each tick's truth row meets the commands of the same tick's signals row, in order."""
+        rows, truths = self._rows, self._truth_rows
+        done = 0
+        for tick, p_cmd, i_cmd in rows:
+            row = truths.pop(tick, None)
+            if row is None:
+                break                                # this tick's truth row is not in yet
+            done += 1
+            if self._truth is not None:
+                self._truth_lines.append(self._truth_format % row)
+            if self.metrics is not None:
+                self.metrics.add(row, p_cmd, i_cmd)
+        if done:
+            del rows[:done]
 
     def _flush(self) -> None:
         if self._truth is not None and self._truth_lines:
@@ -177,7 +217,9 @@ class RunRecorder:
 
     def results(self, dt: float) -> dict:
         """What the run's summary takes from the recorder (after close)."""
-        out = {"log_frames": self.log.frames if self.log is not None else 0, "signals_rows": self.rows}
+        out = {"log_frames": self.log.frames if self.log is not None else 0, "signals_rows": self.rows,
+               "monitor_rejected": self.tap.rx.frames_rejected,
+               "monitor_rejected_by_reason": {k: v for k, v in self.tap.rx.rejected_by_reason().items() if v}}
         if self.metrics is not None:
             out["metrics"] = self.metrics.result(dt)
         if self.load is not None:

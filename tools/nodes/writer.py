@@ -3,7 +3,7 @@ bus.log, signals.csv, plant.csv, metrics and bus load are produced beside the lo
 at lower priority (nice), instead of inside it.
 
 The plant side (`RecorderPipe`) has the recorder's interface; it batches what each tick hands over (frames,
-changed payloads, truth rows) and writes a batch every `BATCH_TICKS` ticks: a 4-byte length and a `marshal`
+truth rows) and writes a batch every `BATCH_TICKS` ticks: a 4-byte length and a `marshal`
 payload. The writer (`python -m tools.nodes.writer`) reads until end of file, which comes when the plant
 closes the pipe or dies: either way it writes everything it has received, so no run loses its log, and it
 never outlives the plant. Its last act is one JSON line of results on stdout.
@@ -72,14 +72,11 @@ class RecorderPipe:
             self._queue(marshal.dumps(self._items))
             self._items = []
 
-    def row(self, tick: int, t: float, changed: list) -> None:
-        self._items.append((0, tick, t, changed))
+    def truth(self, tick: int, row: tuple) -> None:
+        self._items.append((1, tick, row))
         self._ticks += 1
         if self._ticks % BATCH_TICKS == 0:
             self._send()
-
-    def truth(self, tick: int, row: tuple) -> None:
-        self._items.append((1, tick, row))
 
     def lockstep_tick(self, tick: int, t_own: float, own, t_replies: float, replies) -> None:
         self._items.append((2, t_own, own, t_replies, [tuple(f) for f in replies]))
@@ -157,9 +154,7 @@ def main() -> int:
                 break
             for item in marshal.loads(payload):
                 kind = item[0]
-                if kind == 0:
-                    rec.row(item[1], item[2], item[3])
-                elif kind == 1:
+                if kind == 1:
                     rec.truth(item[1], item[2])
                 elif kind == 2:
                     rec.lockstep_tick(0, item[1], item[2], item[3], [new_frame(Frame, f) for f in item[4]])
