@@ -46,6 +46,7 @@ class AbsDesign:
         self.floor = cal["blf"]["barrier_floor"]
         self.k1 = cal["blf"]["k1"]
         self.bvs = cal["blf"]["barrier_v_sched_mps"]
+        self.bcap = cal["blf"].get("barrier_rate_max_rad_s", 0.0) * self.iw / (self.kb * self.r)
         self.wn = cal[self.variant]["ref_wn_rad_s"]
         if self.variant == "pid":
             p = cal["pid"]
@@ -85,16 +86,17 @@ class AbsDesign:
         forces = self.n * mu * nb + self.kd * v * v - self.thrust
         return (self.r / self.kb) * mu * nb - (self.bw / self.kb) * w + self.iw / (self.kb * self.r * self.m) * (1 - lam) * forces
 
-    def barrier_sched(self, v):
-        """min(1, Vx / barrier_v_sched_mps); 1 for the paper's unscheduled law (0)."""
-        return min(1.0, v / self.bvs) if self.bvs > 0 else 1.0
+    def barrier_sched(self, v, qb2):
+        """min(1, Vx / barrier_v_sched_mps, Vx q_b^2 I_w w_max / (k_b r)); 1 for the paper's unscheduled law."""
+        s = min(1.0, v / self.bvs) if self.bvs > 0 else 1.0
+        return min(s, v * qb2 * self.bcap) if self.bcap > 0 else s
 
     def law_blf(self, st, lam, v, w):
         self._ref(st)
         z1 = lam - st.lam_r
         d = max(st.qb2 - z1 * z1, st.dmin)
         bracket = -d * self.k1 * z1 + st.dlam_r
-        return self.f1_pressure(lam, v, w) + v * self.iw / (self.kb * self.r) * bracket - z1 / d * self.barrier_sched(v)
+        return self.f1_pressure(lam, v, w) + v * self.iw / (self.kb * self.r) * bracket - z1 / d * self.barrier_sched(v, st.qb2)
 
     def law_pid(self, st, lam, v, w, pilot):
         self._ref(st)

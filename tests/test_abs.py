@@ -398,11 +398,11 @@ def test_slip_targets_set_in_a_step_move_the_reference_and_the_barrier():
     assert all(isinstance(getattr(s, a), int) for a in ("lam_star", "qb2", "dmin"))
 
 
-def _blf_pressure(ctl, v, z1_frac):
+def _blf_pressure(ctl, v, z1_frac, lam_star=0.161, qb=0.039):
     s, _ = run(ctl, 15, v=v, slip=0.0)
     for _ in range(1500):
-        s, _ = ctl.step(s, inp(v=v, slip=0.161))
-    lam = 0.161 + z1_frac * 0.039
+        s, _ = ctl.step(s, inp(v=v, slip=lam_star))
+    lam = lam_star + z1_frac * qb
     st_copy = type(s)()
     for a in type(s).__slots__:
         setattr(st_copy, a, getattr(s, a))
@@ -413,9 +413,26 @@ def _blf_pressure(ctl, v, z1_frac):
 @pytest.mark.parametrize("v", [8.0, 15.0, 29.0, 45.0])
 def test_barrier_term_is_scheduled_with_speed_below_v_sched(v):
     """p_paper - p_scheduled = (1 - min(1, Vx/30)) z1/(q_b^2 - z1^2): only the barrier term changes."""
-    sched, paper = ctl_for(), ctl_for(blf={"barrier_v_sched_mps": 0.0})
+    sched, paper = ctl_for(), ctl_for(blf={"barrier_v_sched_mps": 0.0, "barrier_rate_max_rad_s": 0.0})
     assert sched.speed_scheduled and not paper.speed_scheduled
     p_s, z1 = _blf_pressure(sched, v, 0.5)
     p_p, _ = _blf_pressure(paper, v, 0.5)
     barrier = z1 / (0.039 ** 2 - z1 ** 2)
     assert abs((p_s - p_p) - (1 - min(1.0, v / 30.0)) * barrier) < 0.2
+
+
+@pytest.mark.parametrize("v", [8.0, 29.0, 45.0, 72.0])
+def test_barrier_loop_gain_is_capped_on_a_narrow_barrier(v):
+    """Icy (q_b = 0.016): the barrier term's loop gain k_b r / (Vx I_w q_b^2) is held at barrier_rate_max_rad_s
+    (32 rad/s) at every speed, where the speed schedule alone leaves 187 rad/s below 30 m/s; on dry (q_b =
+    0.039) the cap is above the schedule (31.6 rad/s at 30 m/s) and changes nothing (previous test)."""
+    capped = ctl_for(runway="icy", blf={"barrier_v_sched_mps": 0.0})
+    paper = ctl_for(runway="icy", blf={"barrier_v_sched_mps": 0.0, "barrier_rate_max_rad_s": 0.0})
+    assert capped.speed_scheduled and not paper.speed_scheduled
+    p_c, z1 = _blf_pressure(capped, v, -0.5, lam_star=0.054, qb=0.016)   # below: p > 0 in both
+    p_p, _ = _blf_pressure(paper, v, -0.5, lam_star=0.054, qb=0.016)
+    barrier = z1 / (0.016 ** 2 - z1 ** 2)
+    factor = v * 0.016 ** 2 * 0.3 * load_calibration("abs")["blf"]["barrier_rate_max_rad_s"] / (2.4 * 0.18)
+    assert factor < 1
+    # 4 %: the wheel-speed LSB is 3.5e-4 of slip at 8 m/s, and the barrier's slope at z1 = -q_b/2 is 8700 kg
+    assert abs((p_c - p_p) - (1 - factor) * barrier) < 0.04 * abs(barrier)

@@ -38,7 +38,7 @@ _REF_FRAC = 28                                    # slip reference and its rate:
 class AbsState:
     """Preallocated controller state (mutated in place by step)."""
 
-    __slots__ = ("mode", "wow_cnt", "td_cnt", "gnd", "w_low", "ema_ok", "power_up", "lam_star", "qb2", "dmin",
+    __slots__ = ("mode", "wow_cnt", "td_cnt", "gnd", "w_low", "ema_ok", "power_up", "lam_star", "qb2", "dmin", "bgain",
                  "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf")
 
     def __init__(self) -> None:
@@ -51,6 +51,7 @@ class AbsState:
         self.lam_star = 0
         self.qb2 = 0
         self.dmin = 1
+        self.bgain = 0         # barrier loop-gain cap: its factor per m/s of Vx, Q24 (0: no cap)
         self.ema_ok = 0        # consecutive samples with EMA_STATUS valid and no EMA fault bit (saturating)
         self.power_up = 0      # samples since start without all inputs valid at once; -1 once they were
         self.lam_r = 0         # slip reference, Q28
@@ -127,6 +128,10 @@ class AbsController:
         bvs = cal.num("blf.barrier_v_sched_mps", 0, 256)
         self._inv_bvs24 = to_q(1 / bvs, 24, "blf.barrier_v_sched_mps") if bvs > 0 else 0
         self._bvs16 = to_q(bvs, 16, "blf.barrier_v_sched_mps")
+        # and capped so that its loop gain k_b r / (Vx I_w q_b^2) (rad/s) stays <= this, whatever the surface:
+        # factor Vx q_b^2 I_w w_max / (k_b r) (0: no cap; docs/firmware.md "Barrier loop gain")
+        wmax = cal.num("blf.barrier_rate_max_rad_s", 0, 1e4, default=0.0)
+        self._bcap16 = to_q(wmax * iw / (kb * r), 16, "blf.barrier_rate_max_rad_s") if wmax > 0 else 0
         wn = cal.num(f"{sec}.ref_wn_rad_s", 0.1, 100)
         self._wn2_16 = to_q(wn * wn, 16, f"{sec}.ref_wn_rad_s")
         self._2wn16 = to_q(2 * wn, 16, f"{sec}.ref_wn_rad_s")
@@ -139,7 +144,7 @@ class AbsController:
             vs = cal.num("pid.v_sched_mps", 0, 256)
             self._inv_vs16 = to_q(1 / vs, 24, "pid.v_sched_mps") if vs > 0 else 0
         # the law in use is speed-scheduled (BLF barrier term, PID gains) or the paper's unscheduled form
-        self.speed_scheduled = bool(self._inv_vs16) if self.variant == "pid" else bool(self._inv_bvs24)
+        self.speed_scheduled = bool(self._inv_vs16) if self.variant == "pid" else bool(self._inv_bvs24 or self._bcap16)
         lg = "logic"
         self.enabled = cal.flag(f"{lg}.enabled")
         self._wow_n = max(1, (cal.integer(f"{lg}.wow_confirm_ms", 0, 10_000) * 1000 + period_us - 1) // period_us)
@@ -175,6 +180,7 @@ class AbsController:
         st.qb2 = (qb * qb + (1 << 23)) >> 24                               # Q32
         dmin = (st.qb2 * self._floor30) >> 30
         st.dmin = dmin if dmin > 0 else 1
+        st.bgain = (self._bcap16 * st.qb2) >> 24 if self._bcap16 else 0           # Q24 per m/s
 
     def step(self, st: AbsState, inputs):
         valid = inputs["valid"]
@@ -336,8 +342,15 @@ class AbsController:
         bracket -= (((d * z1) >> 32) * self._k1) >> 16                                  # slip/s Q16
         p_dyn = (((v16 * self._A4) >> 24) * bracket) >> 16
         barrier = ((z1 << 32) + (d >> 1)) // d                                          # z1/(q_b^2 - z1^2), kg Q16
+        sched = 1 << 16
         if self._inv_bvs24 and v16 < self._bvs16:
-            barrier = (barrier * ((v16 * self._inv_bvs24) >> 24)) >> 16                 # x Vx / v_sched (Q16)
+            sched = (v16 * self._inv_bvs24) >> 24                                       # Vx / v_sched (Q16)
+        if st.bgain:
+            cap = (v16 * st.bgain) >> 24                                                # loop-gain cap (Q16)
+            if cap < sched:
+                sched = cap
+        if sched < 1 << 16:
+            barrier = (barrier * sched) >> 16
         p, o = _sat_flag(p_f1 + p_dyn - barrier)
         st.ovf += o
         return p

@@ -28,7 +28,7 @@ def add_run_args(parser) -> None:
     parser.add_argument("--out", default="runs/latest", help="output folder (default runs/latest)")
     parser.add_argument("--realtime", action="store_true", help="follow the monotonic clock instead of lockstep")
     parser.add_argument("--strict-realtime", action="store_true",
-                        help=f"with --realtime: exit 1 when more than {REALTIME_MISS_LIMIT:.1%} of the ticks missed "
+                        help=f"with --realtime: exit 1 when more than {REALTIME_MISS_LIMIT * 100:.1f}%% of the ticks missed "
                              "their deadline (otherwise a warning line)")
     parser.add_argument("--mil", action="store_true",
                         help="all nodes in one process (model in the loop), frames on an in-process router "
