@@ -26,6 +26,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "stop_time_s": ("s", "time at which the aircraft speed falls below v_stop (0.5 m/s); none if it does not"),
     "stop_distance_m": ("m", "distance rolled until then"),
     "ideal_stop_distance_m": ("m", "plant_sim.ideal.ideal_stop: mu held at mu* whenever the wheels carry load"),
+    "ideal_stop_time_s": ("s", "the ideal stop's time (the same reference)"),
+    "time_vs_ideal": ("-", "stop_time_s / ideal_stop_time_s - 1"),
     "distance_vs_ideal": ("-", "stop_distance_m / ideal_stop_distance_m - 1"),
     "max_slip": ("-", "maximum slip while v > 10 m/s (both wheels)"),
     "max_slip_active": ("-", "maximum slip while v > v_cutout (the ABS's low-speed cut-out, 4 m/s): all of the ABS's range"),
@@ -81,7 +83,7 @@ CONSTANTS: dict[str, str] = {
 }
 RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
-            "mu_utilisation", "airborne_max_pressure_kg"}
+            "mu_utilisation", "airborne_max_pressure_kg", "ideal_stop_time_s", "time_vs_ideal"}
 
 
 def names() -> set[str]:
@@ -154,6 +156,9 @@ def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
         ideal = m["ideal_stop_distance_m"]
         if m["stop_distance_m"] is not None and ideal is not None and math.isfinite(ideal) and ideal > 0:
             m["distance_vs_ideal"] = m["stop_distance_m"] / ideal - 1.0
+        m["ideal_stop_time_s"] = t_ideal = summary.get("ideal_stop_time_s")
+        if m["stop_time_s"] is not None and t_ideal is not None and math.isfinite(t_ideal) and t_ideal > 0:
+            m["time_vs_ideal"] = m["stop_time_s"] / t_ideal - 1.0
         for name, key in _RUN_METRICS.items():
             m[name] = run.get(key)
     else:

@@ -1,13 +1,18 @@
-"""The paper's §4 experiments as a campaign, and its Figs 8-11 and a comparison table from the run folders.
+"""The paper's §4 experiments as a campaign; its Figs 8-11, a comparison table and the claims table from the run
+folders.
 
-    run_paper(out="runs/paper", workers=2)     -> OUT/fig8.png ... fig11.png, OUT/table.md, campaign reports
+    run_paper(out="runs/paper", workers=2)  -> OUT/fig8.png ... fig11.png, fig10/11-paper-calibration.png,
+                                               OUT/table.md, claims.md, claims.json, campaign reports
 
 Fig 8: EMA bench, 2 Hz sine 70-150 kg, PID vs proposed (PFTSMC + fuzzy). Fig 9: EMA bench, 2 Hz triangle
 20-100 kg, PFTSMC without / with the fuzzy corrector. Both EMA figures' claims rest on the paper's own
 gains, so each EMA run is made twice: with the default calibration (calibration/ema.toml, tuned for this
 plant; the figures show these) and with the paper's published gains (calibration/ema-paper.toml, ids
-ending in -paper-gains); Fig 8 also has the practitioner's discrete PID (pid-discrete). Fig 10: dry runway from 72 m/s, PID vs proposed (BLF)
-ABS, panels a-f (speeds, slip, mu). Fig 11: the same on the icy runway.
+ending in -paper-gains); Fig 8 also has the practitioner's discrete PID (pid-discrete), Fig 9 a
+switching-dominated PFTSMC (ids ending in -switching). Fig 10: dry runway from 72 m/s, PID vs proposed (BLF)
+ABS, panels a-f (speeds, slip, mu). Fig 11: the same on the icy runway. Both braking figures are run with
+the default ABS calibration (calibration/abs.toml, both laws speed-scheduled) and with the paper's laws
+(calibration/abs-paper.toml, ids ending in -paper-calibration). The claims: tools/campaign/claims.py.
 """
 from __future__ import annotations
 
@@ -15,17 +20,19 @@ import json
 import math
 from pathlib import Path
 
-from tools.campaign import spec
+from tools.campaign import claims, spec
+from tools.campaign.claims import MARGIN, PAPER
 from tools.campaign.metrics import read_columns
 from tools.campaign.worker import scenario_dir
 
 EMA_DURATION_S = 3.0
 QUICK = {"ema_duration": 1.2, "abs_speed": 40.0, "abs_duration": 1.0}
-# the paper's stated numbers (section 4) -- the only numeric values it gives for the experiments
-PAPER = {
-    "dry": {"lambda_star": 0.161, "mu_star": 0.746, "lambda_max": 0.2},
-    "icy": {"lambda_star": 0.054, "mu_star": 0.2068, "lambda_max": 0.07},
-}
+# the ABS's published laws (Eq 17 unscheduled, a fixed-gain PID): the Fig 10/11 runs ending in -paper-calibration
+ABS_PAPER = "calibration/abs-paper.toml"
+PAPER_SUFFIX = "-paper-calibration"
+# Fig 9 where the switching term matters (docs/firmware.md "Fuzzy corrector"): it dominates k2 s2 while
+# tracking, and the corrector may double it; default gains otherwise. Runs ending in -switching.
+SWITCHING = {"ema_calibration": {"pftsmc": {"tau2": 1500.0}, "fuzzy": {"dtau1_max": 3000.0}}}
 
 
 def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
@@ -43,6 +50,7 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
     for variant, label in (("pftsmc", "no-fuzzy"), ("pftsmc-fuzzy", "fuzzy")):
         sc.append({"id": f"fig9/{label}", **fig9, "ema": variant})
         sc.append({"id": f"fig9/{label}-paper-gains", **fig9, "ema": variant, **paper_gains})
+        sc.append({"id": f"fig9/{label}-switching", **fig9, "ema": variant, **SWITCHING})
     for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
         for variant, label in (("pid", "pid"), ("blf", "proposed")):
             s = {"id": f"{fig}/{label}", "mode": "run", "runway": runway, "abs": variant, "ema": "pftsmc-fuzzy",
@@ -50,6 +58,7 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
             if variant == "blf":
                 s["criteria"] = ["max_slip < lambda_max"]
             sc.append(s)
+            sc.append({**s, "id": f"{fig}/{label}{PAPER_SUFFIX}", "abs_calibration_file": ABS_PAPER})
     return {"campaign": {"name": "paper" + ("-quick" if quick else ""),
                          "description": "Paper section 4: Figs 8-11 (EMA bench and HIL braking runs)"},
             "defaults": {"mil": mil, "criteria": ["deadline_misses == 0", "frames_rejected == 0"]},
@@ -78,12 +87,16 @@ def run_paper(out: str | Path, workers: int | None = None, mil: bool = False, re
     dirs = {sid: scenario_dir(out, sc) for sid, sc in by_id.items()}
     metrics = {r["id"]: (r.get("metrics") or {}) for r in summary["scenarios"]}
     figures = {}
-    for name, fn in (("fig8", fig_ema), ("fig9", fig_ema), ("fig10", fig_abs), ("fig11", fig_abs)):
+    for name, fn, args in (("fig8", fig_ema, ()), ("fig9", fig_ema, ()), ("fig10", fig_abs, ()),
+                           ("fig11", fig_abs, ()), ("fig10-paper-calibration", fig_abs, (PAPER_SUFFIX,)),
+                           ("fig11-paper-calibration", fig_abs, (PAPER_SUFFIX,))):
         try:
-            figures[name] = fn(name, dirs, out / f"{name}.png")
+            figures[name] = fn(name[:5], dirs, out / f"{name}.png", *args)
         except (OSError, ValueError, KeyError, IndexError) as exc:
             figures[name] = f"not drawn: {type(exc).__name__}: {exc}"
     (out / "table.md").write_text(table_md(metrics, summary, quick))
+    status = {r["id"]: r.get("status") for r in summary["scenarios"]}
+    summary["claims"] = claims.write(out, metrics, status, quick)
     summary["figures"] = figures
     return summary
 
@@ -149,10 +162,11 @@ def fig_ema(name: str, dirs: dict, path: Path) -> str:
     return str(path)
 
 
-def fig_abs(name: str, dirs: dict, path: Path) -> str:
+def fig_abs(name: str, dirs: dict, path: Path, suffix: str = "") -> str:
+    """Fig 10 or 11 of the runs f"{name}/pid{suffix}", f"{name}/proposed{suffix}"."""
     plt = _plt()
     runway = "dry" if name == "fig10" else "icy"
-    pair = ((f"{name}/pid", "PID control"), (f"{name}/proposed", "proposed method"))
+    pair = ((f"{name}/pid{suffix}", "PID control"), (f"{name}/proposed{suffix}", "proposed method"))
     fig, axes = plt.subplots(3, 2, figsize=(10, 9.5), sharex="col")
     letters = "abcdef"
     consts = {}
@@ -194,7 +208,9 @@ def fig_abs(name: str, dirs: dict, path: Path) -> str:
         ax.legend(fontsize=8, loc="lower right")
     for ax in axes.flat:
         ax.grid(alpha=0.3)
-    fig.suptitle(f"Fig {name[3:]}: ABS on the {runway} runway from {cfg['speed']:g} m/s")
+    fig.suptitle(f"Fig {name[3:]}: ABS on the {runway} runway from {cfg['speed']:g} m/s, "
+                 + ("the paper's calibration (Eq 17 unscheduled, fixed-gain PID)" if suffix else
+                    "default calibration (speed-scheduled laws)"))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -206,13 +222,15 @@ def _f(v, spec: str = "{:.4g}") -> str:
     return "–" if v is None else spec.format(v)
 
 
-def _cmp(a, b, better: str = "lower") -> str:
+def _cmp(a, b) -> str:
+    """Is b (the candidate) lower than a (the baseline)? The claims' rule (tools/campaign/claims.py MARGIN)."""
     if a is None or b is None:
         return "n/a"
-    if abs(a - b) <= 2e-3 * max(abs(a), abs(b)):
-        return "no difference (within 0.2 %)"
-    ok = b < a if better == "lower" else b > a
-    return "yes" if ok else "**no**"
+    if b < (1.0 - MARGIN) * a:
+        return "yes"
+    if a < (1.0 - MARGIN) * b:
+        return "**no**"
+    return f"no difference (within {MARGIN:.0%})"
 
 
 def table_md(m: dict, summary: dict, quick: bool) -> str:
@@ -223,7 +241,8 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
             + (f" ({len(summary['resumed'])} runs kept from a previous run: that time excludes them)." if summary["resumed"] else ".")
             + (" **Quick mode: short runs, not the paper's conditions.**" if quick else ""), "",
             "The paper gives no numeric results for Figs 8–11, only the test conditions and qualitative claims;"
-            " the 'reproduced?' column checks each claim on our metrics (definitions: docs/campaigns.md).", ""]
+            f" the 'reproduced?' columns compare two runs on one metric (lower by more than {MARGIN:.0%});"
+            " each claim's verdict, with the runs behind it: claims.md (definitions: docs/campaigns.md).", ""]
     ema_rows = (("pressure_rms_error_kg", "pressure RMS error, kg"), ("pressure_max_error_kg", "pressure max error, kg"),
                 ("phase_lag_ms", "phase lag, ms"), ("chattering_p_kg", "chattering index (pressure), kg"),
                 ("chattering_i_a", "chattering index (current command), A"),
@@ -250,7 +269,8 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
                 a, b = abs(a), abs(b)
             rows.append(f"| {claim} ({k}) | {what} | {_cmp(a, b)} |")
     cols9 = (("fig9/no-fuzzy", "without fuzzy, tuned"), ("fig9/fuzzy", "with fuzzy, tuned"),
-             ("fig9/no-fuzzy-paper-gains", "without fuzzy, paper gains"), ("fig9/fuzzy-paper-gains", "with fuzzy, paper gains"))
+             ("fig9/no-fuzzy-paper-gains", "without fuzzy, paper gains"), ("fig9/fuzzy-paper-gains", "with fuzzy, paper gains"),
+             ("fig9/no-fuzzy-switching", "without fuzzy, τ2 1500"), ("fig9/fuzzy-switching", "with fuzzy, τ2 1500"))
     rows += ["", "## Fig 9: EMA (PFTSMC), 2 Hz triangle 20–100 kg, without vs with fuzzy corrector", "",
              "| metric | " + " | ".join(c for _, c in cols9) + " |", "|---" * (len(cols9) + 1) + "|"]
     for k, label in ema_rows:
@@ -260,46 +280,41 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
                      ("chattering_i_excl_corners_a", "fuzzy reduces chattering"),
                      ("pressure_rms_error_kg", "fuzzy reduces tracking error"),
                      ("pressure_max_error_kg", "fuzzy reduces tracking error")):
-        for suffix, what in (("-paper-gains", "paper gains"), ("", "tuned")):
+        for suffix, what in (("-paper-gains", "paper gains"), ("", "tuned"), ("-switching", "switching-dominated")):
             a, b = g(f"fig9/no-fuzzy{suffix}", k), g(f"fig9/fuzzy{suffix}", k)
             rows.append(f"| {claim} ({k}) | {what} | {_cmp(a, b)} |")
     for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
         pv = PAPER[runway]
-        pid, pro = f"{fig}/pid", f"{fig}/proposed"
-        lam_max = g(pro, "lambda_max")
+        cols = ((f"{fig}/pid", "PID"), (f"{fig}/proposed", "proposed (BLF)"),
+                (f"{fig}/pid{PAPER_SUFFIX}", "PID, paper cal."), (f"{fig}/proposed{PAPER_SUFFIX}", "BLF, paper cal."))
         rows += ["", f"## Fig {fig[3:]}: {runway} runway from 72 m/s, PID vs proposed ABS", "",
-                 "| metric | PID | proposed | paper says | reproduced? |", "|---|---|---|---|---|",
-                 f"| λ* (calibration) | {_f(g(pid, 'lambda_star'))} | {_f(g(pro, 'lambda_star'))} | {pv['lambda_star']} | "
-                 f"{'yes' if g(pro, 'lambda_star') == pv['lambda_star'] else '**no**'} |",
-                 f"| λmax (calibration) | {_f(g(pid, 'lambda_max'))} | {_f(lam_max)} | {pv['lambda_max']} | "
-                 f"{'yes' if lam_max == pv['lambda_max'] else '**no**'} |",
-                 f"| μ* (runway model) | {_f(g(pid, 'mu_star'))} | {_f(g(pro, 'mu_star'))} | {pv['mu_star']} | "
-                 f"{'yes' if g(pro, 'mu_star') is not None and abs(g(pro, 'mu_star') - pv['mu_star']) < 5e-4 else '**no**'} |"]
-        mx = g(pro, "max_slip")
-        rows.append(f"| max slip (v > 10 m/s) | {_f(g(pid, 'max_slip'))} | {_f(mx)} | proposed: λ < λmax | "
-                    f"{'n/a' if mx is None or lam_max is None else ('yes' if mx < lam_max else '**no**')} |")
-        ma = g(pro, "max_slip_active")
-        rows.append(f"| max slip (v > ABS cut-out {_f(g(pro, 'v_cutout'))} m/s) | {_f(g(pid, 'max_slip_active'))} | {_f(ma)} | "
-                    f"proposed: λ < λmax | {'n/a' if ma is None or lam_max is None else ('yes' if ma < lam_max else '**no**')} |")
-        if runway == "icy":
-            mp = g(pid, "max_slip")
-            rows.append(f"| PID exceeds λmax? | {_f(mp)} | | PID cannot restrict the slip | "
-                        f"{'n/a' if mp is None or lam_max is None else ('yes' if mp >= lam_max else '**no**')} |")
-        for k, label, claim, better in (
-                ("time_above_lambda_max_s", "time above λmax (v > 10 m/s), s", "proposed constrains the slip", "lower"),
-                ("time_above_lambda_max_active_s", "time above λmax (v > cut-out), s", "proposed constrains the slip", "lower"),
-                ("slip_rms_error", "slip RMS error to λ*", "proposed: stable, smooth slip", "lower"),
-                ("mu_utilisation", "μ utilisation (mean μ/μ*)", "proposed: better adhesion", "higher"),
-                ("stop_distance_m", "stopping distance, m", "–", ""),
-                ("stop_time_s", "stopping time, s", "–", ""),
-                ("ideal_stop_distance_m", "ideal stop (μ = μ*), m", "–", ""),
-                ("pressure_rms_error_kg", "pressure tracking RMS, kg", "–", ""),
-                ("deadline_misses", "deadline misses", "–", ""),
-                ("bus_load_brake", "brake bus load", "–", "")):
-            a, b = g(pid, k), g(pro, k)
-            verdict = ""
-            if claim != "–":
-                verdict = "yes (both 0)" if a == 0 and b == 0 and better == "lower" else _cmp(a, b, better)
-            rows.append(f"| {label} | {_f(a)} | {_f(b)} | {claim} | {verdict} |")
+                 "Default: calibration/abs.toml (both laws speed-scheduled); paper cal.: calibration/abs-paper.toml "
+                 "(Eq 17 unscheduled, fixed-gain PID). EMA pftsmc-fuzzy, default gains, in every run. Verdicts: "
+                 "claims.md.", "",
+                 "| metric | " + " | ".join(c for _, c in cols) + " | paper says |", "|---" * (len(cols) + 2) + "|"]
+        for k, label in (("lambda_star", "λ* (calibration)"), ("lambda_max", "λmax (calibration)"),
+                         ("mu_star", "μ* (runway model)")):
+            vals = [g(sid, k) for sid, _ in cols]
+            same = all(v is not None and abs(v - pv[k]) < 5e-4 for v in vals)
+            rows.append(f"| {label} | " + " | ".join(_f(v) for v in vals)
+                        + f" | {pv[k]}: {'yes' if same else '**no**'} |")
+        for k, label, claim in (
+                ("max_slip", "max slip (v > 10 m/s)", "proposed: λ < λmax"),
+                ("max_slip_active", f"max slip (v > ABS cut-out {_f(g(cols[1][0], 'v_cutout'))} m/s)",
+                 "proposed: λ < λmax" + ("; PID cannot restrict the slip" if runway == "icy" else "")),
+                ("time_above_lambda_max_s", "time above λmax (v > 10 m/s), s", "proposed constrains the slip"),
+                ("time_above_lambda_max_active_s", "time above λmax (v > cut-out), s", "proposed constrains the slip"),
+                ("slip_rms_error", "slip RMS error to λ*", "proposed: stable, smooth slip"),
+                ("mu_utilisation", "μ utilisation (mean μ/μ*)", "proposed: better adhesion"),
+                ("stop_distance_m", "stopping distance, m", "–"),
+                ("ideal_stop_distance_m", "ideal stop (μ = μ*), m", "–"),
+                ("distance_vs_ideal", "distance vs ideal", "maximum adhesion achieved"),
+                ("stop_time_s", "stopping time, s", "–"),
+                ("ideal_stop_time_s", "ideal stop time, s", "–"),
+                ("time_vs_ideal", "time vs ideal", "maximum adhesion achieved"),
+                ("pressure_rms_error_kg", "pressure tracking RMS, kg", "–"),
+                ("deadline_misses", "deadline misses", "–"),
+                ("bus_load_brake", "brake bus load", "–")):
+            rows.append(f"| {label} | " + " | ".join(_f(g(sid, k)) for sid, _ in cols) + f" | {claim} |")
     rows += ["", "Discussion of the differences: docs/reproduction.md.", ""]
     return "\n".join(rows)
