@@ -286,12 +286,37 @@ def spow(x: int, num: int, den: int, s: int, s_out: int) -> int:
     """sign(x) * |x * 2**-s|**(num/den) in Q(s_out), saturated to int32; spow(0) = 0.
 
     num/den may be negative (then the caller must bound |x| away from 0 first); den > 0.
+    exp2_q(log2_q(|x|) * num / den), fused (the same operations, one call instead of three per use: it runs in
+    the EMA law's every step).
     """
     if x == 0:
         return 0
     neg = x < 0
     ax = -x if neg else x
-    l2 = log2_q(ax, s, 24) * num
+    # log2_q(ax, s, 24), inline
+    n = ax.bit_length() - 1
+    m = (ax << (23 - n)) if n < 23 else (ax >> (n - 23))
+    idx = (m >> 15) & 0xFF
+    lo = LOG2_TAB[idx]
+    frac28 = lo + (((LOG2_TAB[idx + 1] - lo) * (m & 0x7FFF) + (1 << 14)) >> 15)
+    l2 = ((n - s) << 24) + ((frac28 + 8) >> 4)                  # rshift_round(frac28, 28 - 24)
+    l2 = I32_MIN if l2 < I32_MIN else (I32_MAX if l2 > I32_MAX else l2)
+    l2 *= num
     y = (l2 + (den >> 1)) // den if l2 >= 0 else -((-l2 + (den >> 1)) // den)
-    r = exp2_q(y, 24, s_out)
+    # exp2_q(y, 24, s_out), inline
+    ip = y >> 24
+    f = y - (ip << 24)
+    idx = f >> 16
+    t = f - (idx << 16)
+    lo = EXP2_TAB[idx]
+    r = lo + (((EXP2_TAB[idx + 1] - lo) * t + (1 << 15)) >> 16)     # Q30 in [1, 2]
+    sh = _EXP2_FRAC - s_out - ip
+    if sh > 62:
+        r = 0
+    elif sh <= 0:
+        r <<= -sh
+        r = I32_MAX if r > I32_MAX else r
+    else:
+        r = (r + (1 << (sh - 1))) >> sh
+        r = I32_MAX if r > I32_MAX else r
     return -r if neg else r

@@ -61,9 +61,8 @@ def _compile(message, length: int, data_id: int, e2e: bool, layout, scales: dict
     """Per-message encode, encode_physical, decode_into and crc_ok, generated from the DBC layout once (the
     codec of the hot path: no loop over signals, no per-frame dict but the caller's)."""
     fields = [f for f in layout if not (e2e and f[0] in E2E_SIGNALS)]
-    enc = ["def encode(raw, counter=0):", "    get = raw.get", "    w = 0"]
-    for name, start, _length, mask, _signed in fields:
-        enc.append(f"    w |= (get({name!r}, 0) & {mask}) << {start}")
+    terms = " | ".join(f"((get({name!r}, 0) & {mask}) << {start})" for name, start, _l, mask, _s in fields) or "0"
+    enc = ["def encode(raw, counter=0):", "    get = raw.get", f"    w = {terms}"]
     phys = ["def encode_physical(values, counter=0):", "    get = values.get", "    w = 0"]
     for name, start, _length, mask, _signed in fields:
         lo, hi = limits[name]      # MessageCodec.to_raw, inline: nearest raw value, saturated to the width
@@ -271,9 +270,9 @@ class MessageRx:
     # E2E state machine (when configured)
     state: str = E2E_INIT
     base_tick: int | None = None
-    next_window: int = 0
-    ok_windows: set = field(default_factory=set)
-    history: list = field(default_factory=list)
+    next_window: int = 0                                # the oldest E2E window (message cycle) not yet closed
+    ok_mask: int = 0                                    # bit i: window next_window + i had a good frame
+    errors: int = 0                                     # bit i: the i-th newest closed window was an error
     ok_run: int = 0
     transitions: list = field(default_factory=list)     # (tick, new state)
     pending: list = field(default_factory=list)         # secured PDU collection: authentic frames awaiting their MAC
@@ -339,7 +338,9 @@ class RxValidator:
             entry.next_window = 0
             entry.state = E2E_VALID
             entry.transitions.append((tick, E2E_VALID))
-        entry.ok_windows.add((tick - entry.base_tick) // entry.cycle_ticks)
+        ahead = (tick - entry.base_tick) // entry.cycle_ticks - entry.next_window
+        if ahead >= 0:
+            entry.ok_mask |= 1 << ahead
 
     def accept(self, frame: Frame, tick: int) -> MessageRx | None:
         """Check one frame; store its raw values if good. Returns the message state if accepted."""
@@ -387,18 +388,19 @@ class RxValidator:
         if entry.base_tick is None:
             return
         due = (tick - entry.base_tick) // entry.cycle_ticks      # windows before this one are complete
-        if due - entry.next_window > cfg.window + cfg.recovery:   # long silence: everything was an error
-            entry.next_window = due - cfg.window
-            entry.ok_windows = {w for w in entry.ok_windows if w >= entry.next_window}
+        gap = due - entry.next_window
+        if gap > cfg.window + cfg.recovery:                       # long silence: everything was an error
+            jump = gap - cfg.window
+            entry.next_window += jump
+            entry.ok_mask >>= jump
+        recent = (1 << cfg.window) - 1
         while entry.next_window < due:
-            ok = entry.next_window in entry.ok_windows
-            entry.ok_windows.discard(entry.next_window)
+            ok = entry.ok_mask & 1
+            entry.ok_mask >>= 1
             entry.next_window += 1
-            entry.history.append(ok)
-            if len(entry.history) > cfg.window:
-                entry.history.pop(0)
+            entry.errors = ((entry.errors << 1) | (not ok)) & recent
             if entry.state == E2E_VALID:
-                if entry.history.count(False) > cfg.max_errors:
+                if entry.errors.bit_count() > cfg.max_errors:
                     entry.state = E2E_INVALID
                     entry.ok_run = 0
                     entry.transitions.append((tick, E2E_INVALID))
@@ -406,7 +408,7 @@ class RxValidator:
                 entry.ok_run = entry.ok_run + 1 if ok else 0
                 if entry.ok_run >= cfg.recovery:
                     entry.state = E2E_VALID
-                    entry.history.clear()
+                    entry.errors = 0
                     entry.transitions.append((tick, E2E_VALID))
 
     def entry_valid(self, entry: MessageRx, tick: int) -> bool:

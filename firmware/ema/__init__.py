@@ -17,7 +17,7 @@ import math
 
 from firmware import signal_formats as sf
 from firmware.calibration import Cal, CalibrationError, make_time, to_q
-from firmware.fixedpoint import sat32, sat16, spow, clamp
+from firmware.fixedpoint import I32_MAX, I32_MIN, sat32, sat16, spow, clamp
 from firmware.ema import fuzzy
 
 VARIANTS = ("pftsmc-fuzzy", "pftsmc", "pid", "pid-discrete")
@@ -33,6 +33,9 @@ DZ2_CLAMP_KG_S = 32768                                # |z2'| in the bracket's p
 _Z2C16 = Z2_CLAMP_KG << 16
 _DZ2C12 = DZ2_CLAMP_KG_S << 12
 _S2BIG = 1 << 31                                      # beyond: k2 s2 at 12 bits less (int64 range)
+
+
+_S32 = 2147483647                                  # _sat_flag's symmetric int32 bound
 
 
 class EmaState:
@@ -286,16 +289,22 @@ class EmaController:
         v += (g2 * r) >> 10
         a += (g3 * r) >> 10
         j += (g4 * r) >> 10
-        x1, o1 = _sat_flag((x + (1 << 23)) >> 24)
-        x2, o2 = _sat_flag((v + (1 << 19)) >> 20)
-        x3, o3 = _sat_flag((a + (1 << 15)) >> 16)
-        x4, o4 = _sat_flag((j + (1 << 13)) >> 14)
-        st.x1, st.x2, st.x3, st.x4 = x1, x2, x3, x4
-        st.ovf += o1 + o2 + o3 + o4
+        x1 = (x + (1 << 23)) >> 24
+        x2 = (v + (1 << 19)) >> 20
+        x3 = (a + (1 << 15)) >> 16
+        x4 = (j + (1 << 13)) >> 14
+        if -_S32 <= x1 <= _S32 and -_S32 <= x2 <= _S32 and -_S32 <= x3 <= _S32 and -_S32 <= x4 <= _S32:
+            st.x1, st.x2, st.x3, st.x4 = x1, x2, x3, x4
+        else:                                      # stored as int32: saturated, counted
+            (st.x1, o1), (st.x2, o2), (st.x3, o3), (st.x4, o4) = (_sat_flag(x1), _sat_flag(x2), _sat_flag(x3),
+                                                                  _sat_flag(x4))
+            st.ovf += o1 + o2 + o3 + o4
         # one tick ahead: p*' dt = v + a + j/2, p*'' dt^2 = a + j (Q40), scaled by 1/dt, 1/dt^2
-        vel12 = sat32(((((v + a + (j >> 1)) >> 20) * self._inv_dt16) + (1 << 23)) >> 24)
-        acc8 = sat32(((((a + j) >> 16) * self._inv_dt2) + (1 << 15)) >> 16)
-        pos16 = sat32((x + v + (a >> 1) + ((j >> 14) * _SIXTH30 >> 16) + (1 << 23)) >> 24)
+        vel12 = ((((v + a + (j >> 1)) >> 20) * self._inv_dt16) + (1 << 23)) >> 24
+        acc8 = ((((a + j) >> 16) * self._inv_dt2) + (1 << 15)) >> 16
+        pos16 = (x + v + (a >> 1) + ((j >> 14) * _SIXTH30 >> 16) + (1 << 23)) >> 24
+        if not (I32_MIN <= vel12 <= I32_MAX and I32_MIN <= acc8 <= I32_MAX and I32_MIN <= pos16 <= I32_MAX):
+            vel12, acc8, pos16 = sat32(vel12), sat32(acc8), sat32(pos16)
         return pos16, vel12, acc8
 
     def _diff_filter(self, st: EmaState, p_in: int) -> tuple[int, int, int]:
@@ -317,20 +326,22 @@ class EmaController:
         z2 = p16 - pr16                                                        # kg Q16
         dz2 = sat32(((self._G16 * w_raw) >> (_W_FRAC + 4)) - dpr12)            # Eq 22, kg/s Q12
         az = z2 if z2 >= 0 else -z2
-        zc = clamp(z2, -_Z2C16, _Z2C16)
+        zc = -_Z2C16 if z2 < -_Z2C16 else (_Z2C16 if z2 > _Z2C16 else z2)      # clamp, inline (every step)
         zsq = (zc * zc) >> 16                                                   # z2^2, kg^2 Q16
         pw = spow(az, self._n0, self._m0, 16, 16)                               # |z2|^(n0/m0) Q16
         sz = pw if z2 >= 0 else -pw
         # s2 = z2' + alpha z2^3 + beta sig(z2)^(n0/m0)   (Eq 24), kg/s Q12 (int64)
         s2 = dz2 + ((((zsq * zc) >> 24) * self._alpha) >> 12) + ((sz * self._beta) >> 20)
         if self._fuzzy is not None:
-            iz = clamp((z2 * self._kz + (1 << 31)) >> 32, -2, 2) + 2
-            idz = clamp((dz2 * self._kdz + (1 << 35)) >> 36, -2, 2) + 2
+            iz = (z2 * self._kz + (1 << 31)) >> 32
+            iz = 0 if iz < -2 else (4 if iz > 2 else iz + 2)
+            idz = (dz2 * self._kdz + (1 << 35)) >> 36
+            idz = 0 if idz < -2 else (4 if idz > 2 else idz + 2)
             k2, tau1 = self._fuzzy[idz][iz]
             st.k2, st.tau1 = k2, tau1
         else:
             k2, tau1 = self._k2, self._tau1
-        dzc = clamp(dz2, -_DZ2C12, _DZ2C12)
+        dzc = -_DZ2C12 if dz2 < -_DZ2C12 else (_DZ2C12 if dz2 > _DZ2C12 else dz2)
         # d/dt sig(z2)^(n0/m0) = (n0/m0) |z2|^(n0/m0 - 1) z2', |z2| floored at eps (singular at 0)
         g16 = ((pw << 16) + (az >> 1)) // az if az > self._eps16 else self._geps16
         # bracket of Eq 27 in kg/s^2 Q8: p*'' - alpha l z2^2 z2' - beta a |z2|^(a-1) z2' - k2 s2 - tau s2^(n/m)
