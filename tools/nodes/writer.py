@@ -11,7 +11,6 @@ never outlives the plant. Its last act is one JSON line of results on stdout.
 from __future__ import annotations
 
 import json
-import marshal
 import os
 import pickle
 import struct
@@ -69,7 +68,7 @@ class RecorderPipe:
 
     def _send(self) -> None:
         if self._items:
-            self._queue(marshal.dumps(self._items))
+            self._queue(pickle.dumps(self._items, protocol=pickle.HIGHEST_PROTOCOL))
             self._items = []
 
     def truth(self, tick: int, row: tuple) -> None:
@@ -79,10 +78,10 @@ class RecorderPipe:
             self._send()
 
     def lockstep_tick(self, tick: int, t_own: float, own, t_replies: float, replies) -> None:
-        self._items.append((2, t_own, own, t_replies, [tuple(f) for f in replies]))
+        self._items.append((2, t_own, own, t_replies, replies))
 
     def frames(self, frames, stamps, own: bool) -> None:
-        self._items.append((3, [tuple(f) for f in frames], list(stamps), own))
+        self._items.append((3, frames, list(stamps), own))
 
     def drain(self) -> None:
         """Nothing to do here: the writer drains as batches arrive."""
@@ -143,7 +142,6 @@ def main() -> int:
     spec = pickle.loads(_read_exact(stream, _LEN.unpack(head)[0]))
     dt = spec.pop("dt")
     rec = RunRecorder(BusDatabase.shared(spec.pop("dbc")), **spec)
-    new_frame = tuple.__new__
     try:
         while True:
             head = _read_exact(stream, _LEN.size)
@@ -152,14 +150,14 @@ def main() -> int:
             payload = _read_exact(stream, _LEN.unpack(head)[0])
             if payload is None:
                 break
-            for item in marshal.loads(payload):
+            for item in pickle.loads(payload):
                 kind = item[0]
                 if kind == 1:
                     rec.truth(item[1], item[2])
                 elif kind == 2:
-                    rec.lockstep_tick(0, item[1], item[2], item[3], [new_frame(Frame, f) for f in item[4]])
+                    rec.lockstep_tick(0, item[1], item[2], item[3], item[4])
                 else:
-                    rec.frames([new_frame(Frame, f) for f in item[1]], item[2], item[3])
+                    rec.frames(item[1], item[2], item[3])
             rec.drain()
     finally:
         rec.close()
