@@ -50,6 +50,26 @@ def bench(ctl, inputs, n: int) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
+def bench_estimator(inputs, n: int) -> float:
+    """The friction-peak estimator's step alone (firmware/abs/friction.py), gated on, on the same inputs."""
+    from firmware import signal_formats as sf
+
+    ctl = fa.make_abs(load_calibration("abs", overrides={"runway": "auto"}))
+    est, st = ctl.estimator, ctl.estimator.init()
+    r24, sh = ctl._r24, sf.WHEEL_SPEED_OMEGA1[2]
+    args = []
+    for i in inputs:
+        w1, w2 = i["WHEEL_SPEED"]["Omega1"], i["WHEEL_SPEED"]["Omega2"]
+        args.append((1, i["AIRCRAFT_SPEED"]["Vx"] << 8, (w1 * r24) >> (sh + 8), (w2 * r24) >> (sh + 8), w1, w2,
+                     i["EMA_STATUS"]["PressureFb"]))
+    m = len(args)
+    step = est.step
+    t0 = time.perf_counter()
+    for k in range(n):
+        step(st, *args[k % m])
+    return (time.perf_counter() - t0) / n * 1e6
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=20000, help="steps per variant")
@@ -63,6 +83,9 @@ def main(argv=None) -> int:
     for v in fa.VARIANTS:
         ctl = fa.make_abs(load_calibration("abs", overrides={"variant": v}))
         print(f"{'abs ' + v:<22}{bench(ctl, rec_a, args.n):>10.1f}")
+        ctl = fa.make_abs(load_calibration("abs", overrides={"variant": v, "runway": "auto"}))
+        print(f"{'abs ' + v + ' auto':<22}{bench(ctl, rec_a, args.n):>10.1f}")
+    print(f"{'friction estimator':<22}{bench_estimator(rec_a, args.n):>10.1f}")
     for v in fe.VARIANTS:
         ctl = fe.make_ema(load_calibration("ema", overrides={"variant": v}))
         print(f"{'ema ' + v:<22}{bench(ctl, rec_e, args.n):>10.1f}")

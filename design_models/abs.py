@@ -5,6 +5,7 @@ import math
 
 from firmware import signal_formats as sf
 from firmware.abs import ANTISKID, FAILSAFE_PILOT, LOW_SPEED_PASSTHROUGH, OFF, TOUCHDOWN_WAIT
+from design_models.friction import FrictionDesign
 
 
 def _dec(raw, fmt):
@@ -40,9 +41,7 @@ class AbsDesign:
         self.kl = 0.5 * v["lift_coeff"] * v["air_density_kgm3"] * v["lift_area_m2"]
         self.kd = 0.5 * v["drag_coeff"] * v["air_density_kgm3"] * v["drag_area_m2"]
         self.thrust = v["residual_thrust_n"]
-        rw = cal["runways"][cal["runway"]]
-        self.c1, self.c2, self.c3 = rw["c1"], rw["c2"], rw["c3"]
-        self.lam_ref, self.lam_max = rw["lambda_ref"], rw["lambda_max"]
+        self.cal, self.runway = cal, cal["runway"]
         self.floor = cal["blf"]["barrier_floor"]
         self.k1 = cal["blf"]["k1"]
         self.bvs = cal["blf"]["barrier_v_sched_mps"]
@@ -66,21 +65,23 @@ class AbsDesign:
         st = AbsDesignState()
         st.mode = TOUCHDOWN_WAIT if self.enabled else OFF
         st.ema_ok = self.ema_rec_n
-        self.set_slip_targets(st, self.lam_ref, self.lam_max)
+        st.fr = FrictionDesign(self.cal, self.runway, {"n": self.n, "r": self.r, "kb": self.kb, "bw": self.bw,
+                                                         "iw": self.iw, "a": self.a, "b": self.b, "h": self.h,
+                                                         "mg": self.m * self.g, "kl": self.kl}, self.dt)
+        self.set_slip_targets(st, *st.fr.targets)
         return st
 
     def set_slip_targets(self, st, lam_star, lam_max):
         st.lam_star = lam_star
+        if st.lam_r > lam_star:
+            st.lam_r, st.dlam_r = lam_star, 0.0
         st.qb2 = (lam_max - lam_star) ** 2
         st.dmin = st.qb2 * self.floor
 
-    def mu(self, lam):
-        lam = min(max(lam, 0.0), 1.0)
-        return self.c1 * (1 - math.exp(-self.c2 * lam)) - self.c3 * lam
-
-    def f1_pressure(self, lam, v, w):
-        """(Vx I_w / (k_b r)) * (-f1(lambda)) of Eq 8, i.e. the pressure that balances the model."""
-        mu = self.mu(lam)
+    def f1_pressure(self, st, lam, v, w):
+        """(Vx I_w / (k_b r)) * (-f1(lambda)) of Eq 8, i.e. the pressure that balances the model of the surface in
+        use (the calibration's runway, or the friction estimator's choice)."""
+        mu = st.fr.mu_model(st.fr.cls, lam)
         w_net = max(0.0, self.m * self.g - self.kl * v * v)
         nb = w_net * self.a / (self.n * (self.a + self.b + mu * self.h))
         forces = self.n * mu * nb + self.kd * v * v - self.thrust
@@ -96,7 +97,7 @@ class AbsDesign:
         z1 = lam - st.lam_r
         d = max(st.qb2 - z1 * z1, st.dmin)
         bracket = -d * self.k1 * z1 + st.dlam_r
-        return self.f1_pressure(lam, v, w) + v * self.iw / (self.kb * self.r) * bracket - z1 / d * self.barrier_sched(v, st.qb2)
+        return self.f1_pressure(st, lam, v, w) + v * self.iw / (self.kb * self.r) * bracket - z1 / d * self.barrier_sched(v, st.qb2)
 
     def law_pid(self, st, lam, v, w, pilot):
         self._ref(st)
@@ -177,6 +178,9 @@ class AbsDesign:
         else:
             mode = TOUCHDOWN_WAIT
         st.mode = mode
+        wr1, wr2 = w1 * self.r, w2 * self.r
+        if st.fr.step(mode == ANTISKID, v, w1, w2, _dec(es["PressureFb"], sf.EMA_STATUS_PRESSURE_FB)):
+            self.set_slip_targets(st, *st.fr.targets)
         if mode == ANTISKID:
             w = 0.5 * (w1 + w2)
             p = self.law_blf(st, lam, v, w) if self.variant == "blf" else self.law_pid(st, lam, v, w, pilot)
@@ -185,7 +189,8 @@ class AbsDesign:
         else:
             p = pilot
         p = min(max(p, 0.0), pilot)
-        return st, {"p_cmd_kg": p, "mode": mode, "slip": lam, "slip_ref": st.lam_r}
+        return st, {"p_cmd_kg": p, "mode": mode, "slip": lam, "slip_ref": st.lam_r, "surface": st.fr.cls,
+                    "mu": st.fr.mu, "mu_star": st.fr.mu_star_est}
 
     def _enter(self, st, lam):
         st.lam_r = min(max(lam, 0.0), st.lam_star)

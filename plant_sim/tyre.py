@@ -95,6 +95,12 @@ PRESET_NOTES: dict[str, str] = {
 }
 PRESET_NOTES.update({k: "Burckhardt (1993) table" for k in BURCKHARDT_TABLE})
 
+# The slip bound lambda_max of each surface: a design bound for lateral stability (the paper's 0.2 dry, 0.07 icy,
+# sections 4.2/4.3), plant-side truth for the metrics and criteria (never read by the ABS). Other presets and
+# custom coefficients: 1.25 lambda* (the paper's ratios are 0.2/0.161 = 1.24 and 0.07/0.054 = 1.30).
+LAMBDA_MAX: dict[str, float] = {"dry": 0.2, "icy": 0.07}
+LAMBDA_MAX_RATIO = 1.25
+
 
 @dataclass(frozen=True)
 class RunwaySegment:
@@ -113,6 +119,13 @@ class RunwaySegment:
     @property
     def mu_star(self) -> float:
         return peak(self.c1, self.c2, self.c3)[1]
+
+    @property
+    def lambda_max(self) -> float:
+        """The surface's slip bound (LAMBDA_MAX; 1.25 lambda* for a preset without one or changed coefficients)."""
+        if self.preset in LAMBDA_MAX and (self.c1, self.c2, self.c3) == tuple(PRESETS[self.preset]):
+            return LAMBDA_MAX[self.preset]
+        return round(LAMBDA_MAX_RATIO * self.lambda_star, 4)
 
 
 @dataclass(frozen=True)

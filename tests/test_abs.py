@@ -234,7 +234,7 @@ def test_blf_command_is_model_balance_at_zero_error():
     d = AbsDesign(cal)
     w = 30.0 * (1 - 0.161) / R
     lam_meas = out["ABS_STATUS"]["Slip"] / 65536
-    expect = d.f1_pressure(lam_meas, 30.0, w) - (lam_meas - 0.161) / (0.039**2 - (lam_meas - 0.161) ** 2)
+    expect = d.f1_pressure(d.init(), lam_meas, 30.0, w) - (lam_meas - 0.161) / (0.039**2 - (lam_meas - 0.161) ** 2)
     assert abs(p_kg(out) - expect) < 0.5
 
 

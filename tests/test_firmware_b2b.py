@@ -257,3 +257,73 @@ def test_ema_random_step(variant, cal_name, p_ref, z2, w, x2, x3, x4, dmeas, int
     if variant == "pftsmc-fuzzy":
         assume(not on_fuzzy_boundary(cal, d, i))
     assert abs(of["MOTOR_CMD"]["CurrentCmd"] / 1024 - od["i_cmd_a"]) <= EMA_BOUND_A + dz2_sensitivity_bound(cal, d, i)
+
+
+# ----------------------------------------------------------------------------- friction-peak estimator (issue 11)
+MU_FORCE_BOUND = 1e-4      # |mu fixed - mu float| x load fraction: the tyre force, in units of the weight (1e-5 measured)
+SURFACE_SWITCH_TICKS = 2   # the selector's switch at a jump: at most this many ABS periods apart
+FIRST_SWITCH_TICKS = 50    # its first one, prior -> surface after touchdown: the lightly loaded wheel's error
+                           # crosses the floor slowly, so rounding moves the crossing (measured 34 periods)
+
+
+@functools.lru_cache(maxsize=None)
+def recorded_auto(runway: str, v0: float, duration: float):
+    rec = []
+    orig = fa.AbsController.step
+
+    def sa(self, s, i):
+        rec.append(snapshot(i))
+        return orig(self, s, i)
+
+    fa.AbsController.step = sa
+    try:
+        simulate(runway, v0, abs_overrides={"runway": "auto"}, pilot=lambda t: 400.0, duration=duration)
+    finally:
+        fa.AbsController.step = orig
+    return rec
+
+
+@pytest.mark.parametrize("variant", ["blf", "pid"])
+@pytest.mark.parametrize("runway", ["dry,300:icy", "icy,300:dry"])
+def test_friction_estimator_recorded(runway, variant):
+    """runway = "auto" across a friction jump. The selector: measured mu (Eq 3 and Eq 1) of both models within
+    MU_FORCE_BOUND of the weight, the same surfaces chosen, the switches within the bounds above. The law: with
+    the float model made to follow the firmware's surface decisions (the switch timing is the selector's test),
+    the pressure command within the ABS run bound."""
+    rec = recorded_auto(runway, 60.0, 9.0)
+    cal = load_calibration("abs", overrides={"variant": variant, "runway": "auto"})
+    f, d = fa.make_abs(cal), AbsDesign(cal)
+    sf_, sd = f.init(), d.init()
+    switches_f, switches_d = [], []
+    worst_mu = 0.0
+    for k, i in enumerate(rec):
+        cls_f, cls_d = sf_.fr.cls, sd.fr.cls
+        sf_, _ = f.step(sf_, i)
+        sd, od = d.step(sd, i)
+        if sf_.fr.cls != cls_f:
+            switches_f.append((k, sf_.fr.cls))
+        if sd.fr.cls != cls_d:
+            switches_d.append((k, sd.fr.cls))
+        if od["mode"] == fa.ANTISKID:
+            v = i["AIRCRAFT_SPEED"]["Vx"] / 256
+            load = max(0.0, 1 - d.kl * v * v / (d.m * d.g))
+            worst_mu = max(worst_mu, abs(sf_.fr.mu / 65536 - sd.fr.mu) * load)
+    # the prior (icy) is replaced at most twice: by the first surface after touchdown (if not icy), at the jump
+    assert [c for _, c in switches_f] == [c for _, c in switches_d] and 1 <= len(switches_f) <= 2
+    ticks = [(a, b) for (a, _), (b, _) in zip(switches_f, switches_d)]
+    bounds = [FIRST_SWITCH_TICKS, SURFACE_SWITCH_TICKS][-len(ticks):]
+    assert all(abs(a - b) <= bnd for (a, b), bnd in zip(ticks, bounds)), (switches_f, switches_d)
+    assert worst_mu <= MU_FORCE_BOUND
+    sf_, sd = f.init(), d.init()
+    worst_p, n_anti = 0.0, 0
+    for i in rec:
+        sf_, of = f.step(sf_, i)
+        sd, od = d.step(sd, i)
+        if sd.fr.cls != sf_.fr.cls:
+            sd.fr.cls = sf_.fr.cls
+            d.set_slip_targets(sd, *sd.fr.targets)
+        elif od["mode"] == fa.ANTISKID:
+            n_anti += 1
+            worst_p = max(worst_p, abs(of["PRESSURE_CMD"]["PressureCmd"] / 16 - od["p_cmd_kg"]))
+    assert n_anti > 1000
+    assert worst_p <= ABS_RUN_BOUND_KG[variant]

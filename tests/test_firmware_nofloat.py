@@ -75,6 +75,9 @@ def _all_int(obj, where="") -> list[str]:
     elif isinstance(obj, (tuple, list)):
         for i, v in enumerate(obj):
             bad += _all_int(v, f"{where}[{i}]")
+    elif hasattr(type(obj), "__slots__") and not isinstance(obj, int):
+        for s in type(obj).__slots__:             # a preallocated sub-state (the friction estimator's)
+            bad += _all_int(getattr(obj, s), f"{where}.{s}")
     elif type(obj) is not int:
         bad.append(f"{where}: {type(obj).__name__}")
     return bad
@@ -90,7 +93,7 @@ b01 = st.integers(0, 1)
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.sampled_from(ABS_VARIANTS), st.sampled_from(["dry", "icy"]),
+@given(st.sampled_from(ABS_VARIANTS), st.sampled_from(["dry", "icy", "auto"]),
        st.lists(st.tuples(u16, u16, u16, b01, u16, u16, st.booleans(), st.booleans()), min_size=1, max_size=40))
 def test_abs_state_and_outputs_are_int(variant, runway, seq):
     ctl = make_abs(load_calibration("abs", overrides={"variant": variant, "runway": runway}))

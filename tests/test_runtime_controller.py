@@ -125,7 +125,8 @@ def test_outputs_go_out_at_the_dbc_cycle():
     sent = run_ticks(node, range(20))
     for k in range(20):
         names = sorted(DB.by_id[fid].name for _, fid, _ in sent[k])
-        assert names == (["ABS_STATUS", "PRESSURE_CMD"] if k % 2 == 0 else []), k
+        want = ["ABS_STATUS", "PRESSURE_CMD"] if k % 2 == 0 else []
+        assert names == (sorted(want + ["ABS_FRICTION"]) if k % 10 == 0 else want), k     # 10 ms frame
     assert len(ctl.calls) == 10                                # ABS task every 2 base ticks
     node, ctl = ema_node()
     sent = run_ticks(node, range(20), buses=("actuator", "brake"))

@@ -45,7 +45,7 @@ def test_crc_ignores_byte0_and_depends_on_every_other_byte_and_data_id():
 def test_data_ids_are_unique_per_e2e_message():
     """Profile 2 tells masqueraded frames apart by data ID: two messages must not share one."""
     ids = [c.data_id for c in E2E]
-    assert len(E2E) == 9 and len(set(ids)) == len(ids)      # 9 with WHEEL_SPEED_MAC (SecOC, docs/security.md)
+    assert len(E2E) == 10 and len(set(ids)) == len(ids)     # 10 with WHEEL_SPEED_MAC (SecOC, docs/security.md), ABS_FRICTION
 
 
 @pytest.mark.parametrize("name", sorted(DB.by_name))

@@ -134,9 +134,9 @@ def simulate(runway: str = "dry", v0: float = 72.0, abs_variant: str = "blf", em
     if m["stop_distance_m"] is not None and math.isfinite(ideal_x) and ideal_x > 0:
         m["distance_vs_ideal"] = m["stop_distance_m"] / ideal_x - 1.0
     m["max_slip_above_10mps"] = m["max_slip_above_10ms"]
-    lam_max = abs_cal.get("runways", {}).get(runway, {}).get("lambda_max")
-    if lam_max is not None:
-        m["lambda_max"] = lam_max
+    # the bound of the first runway segment (plant truth; the ABS calibration's table for a known runway)
+    m["lambda_max"] = abs_cal.get("runways", {}).get(runway, {}).get("lambda_max",
+                                                                     plant_cfg.runway.segments[0].lambda_max)
     node = {n.name: n for n in controllers}
     info = {"runway": runway, "v0": v0, "abs_variant": abs_variant, "ema_variant": ema_variant if use_ema else None,
             "abs_overflows": node["abs"].state.ovf,

@@ -20,34 +20,69 @@ EMA_SETTLE_S = 1.0          # EMA bench: the first second (start transient) is l
 _T, _VX, _SLIP, _MU, _P, _X, _SLIP2, _MU2, _I, _WOW = 0, 1, 3, 4, 6, 7, 9, 10, 13, 17
 
 
+WHEEL_LOCK_SLIP = 0.95     # "wheel lock": slip at or above this
+
+
+class _Segment:
+    """Slip metrics of one runway segment, over the samples with the aircraft on it (plant truth x)."""
+
+    __slots__ = ("x_start", "preset", "lambda_star", "lambda_max", "mu_star", "t_enter", "v_enter", "max_slip_10",
+                 "max_slip_active", "time_above_10", "time_above_active", "t_last_above", "lock_s")
+
+    def __init__(self, seg) -> None:
+        self.x_start, self.preset = seg.x_start, seg.preset
+        self.lambda_star, self.lambda_max, self.mu_star = seg.lambda_star, seg.lambda_max, seg.mu_star
+        self.t_enter = self.v_enter = None
+        self.max_slip_10 = self.max_slip_active = math.nan
+        self.time_above_10 = self.time_above_active = 0.0
+        self.t_last_above = None
+        self.lock_s = 0.0
+
+    def result(self, dt: float, v_cut) -> dict:
+        active = v_cut is not None
+        return {"x_start_m": self.x_start, "preset": self.preset, "lambda_star": self.lambda_star,
+                "lambda_max": self.lambda_max, "mu_star": self.mu_star, "entered_s": self.t_enter,
+                "v_enter_mps": self.v_enter, "max_slip": self.max_slip_10,
+                "max_slip_active": self.max_slip_active if active else None,
+                "time_above_lambda_max_s": self.time_above_10,
+                "time_above_lambda_max_active_s": self.time_above_active if active else None,
+                "recovery_s": (0.0 if self.t_last_above is None else self.t_last_above + dt - self.t_enter)
+                if active and self.t_enter is not None else None,
+                "wheel_lock_s": self.lock_s if active else None}
+
+
 class BrakingMetrics:
-    """Slip, adhesion and pressure-tracking metrics of a braking run."""
+    """Slip, adhesion and pressure-tracking metrics of a braking run. Slip bounds are those of the runway segment
+    under the aircraft (plant truth: RunwaySegment.lambda_max, the design bound of each surface), also per segment."""
 
     def __init__(self, runway, lambda_star: float | None, lambda_max: float | None, v_cutout: float | None) -> None:
-        self.runway = runway                       # plant_sim Runway (mu* of the segment under the aircraft)
-        self.lambda_star, self.lambda_max, self.v_cutout = lambda_star, lambda_max, v_cutout
+        self.runway = runway                       # plant_sim Runway (the segment under the aircraft)
+        # the ABS calibration's runway table (None with runway = "auto"): kept for the report
+        self.lambda_star_cal, self.lambda_max_cal, self.v_cutout = lambda_star, lambda_max, v_cutout
         self.max_slip_all = 0.0
         self.max_slip_10 = math.nan
         self.max_slip_active = math.nan
+        self.max_ratio_active = math.nan
         self.time_above_10 = 0.0
         self.time_above_active = 0.0
+        self.lock_s = 0.0
         self.n_braking = 0
         self.slip_err2 = 0.0
         self.mu_norm_sum = 0.0
         self._t_prev: float | None = None
+        self.segments = [_Segment(s) for s in runway.segments]
         self._seg_x = [s.x_start for s in runway.segments]
-        self._seg_mu = [s.mu_star for s in runway.segments]
         self.ref, self.act, self.cmd = array("d"), array("d"), array("d")
         self.first_braking: int | None = None
         self.last_braking: int | None = None
         self.airborne_max_p: float | None = None      # touchdown protection: true pressure without weight on wheels
 
-    def _mu_star_at(self, x: float) -> float:
-        mu = self._seg_mu[0]
-        for xs, m in zip(self._seg_x, self._seg_mu):
+    def _segment_at(self, x: float) -> "_Segment":
+        k = 0
+        for i, xs in enumerate(self._seg_x):
             if x >= xs:
-                mu = m
-        return mu
+                k = i
+        return self.segments[k]
 
     def add(self, row, p_cmd: float, i_cmd: float) -> None:
         t, v = row[_T], row[_VX]
@@ -56,49 +91,68 @@ class BrakingMetrics:
         slip = row[_SLIP] if row[_SLIP] >= row[_SLIP2] else row[_SLIP2]
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
-        lam_max = self.lambda_max
+        seg = self._segment_at(row[_X])
+        if seg.t_enter is None:
+            seg.t_enter, seg.v_enter = t, v
+        lam_max = seg.lambda_max
         if v > V_SLIP_MPS and slip > self.max_slip_all:
             self.max_slip_all = slip
         v_cut = self.v_cutout
         if v_cut is not None and v > v_cut:
             if not slip <= self.max_slip_active:          # also replaces the initial nan
                 self.max_slip_active = slip
-            if lam_max is not None and slip >= lam_max:
+            if not slip <= seg.max_slip_active:
+                seg.max_slip_active = slip
+            if not slip / lam_max <= self.max_ratio_active:
+                self.max_ratio_active = slip / lam_max
+            if slip >= lam_max:
                 self.time_above_active += dt
+                seg.time_above_active += dt
+                seg.t_last_above = t
+            if slip >= WHEEL_LOCK_SLIP:
+                self.lock_s += dt
+                seg.lock_s += dt
         if v > V_MIN_MPS:
             if not slip <= self.max_slip_10:
                 self.max_slip_10 = slip
-            if lam_max is not None and slip >= lam_max:
+            if not slip <= seg.max_slip_10:
+                seg.max_slip_10 = slip
+            if slip >= lam_max:
                 self.time_above_10 += dt
+                seg.time_above_10 += dt
             if row[_WOW]:
                 k = len(self.ref)
                 if self.first_braking is None:
                     self.first_braking = k
                 self.last_braking = k
                 self.n_braking += 1
-                if self.lambda_star is not None:
-                    self.slip_err2 += (slip - self.lambda_star) ** 2
-                mus = self._mu_star_at(row[_X])
-                if mus > 0:
-                    self.mu_norm_sum += 0.5 * (row[_MU] + row[_MU2]) / mus
+                self.slip_err2 += (slip - seg.lambda_star) ** 2
+                if seg.mu_star > 0:
+                    self.mu_norm_sum += 0.5 * (row[_MU] + row[_MU2]) / seg.mu_star
         self.ref.append(p_cmd)
         self.act.append(row[_P])
         self.cmd.append(i_cmd)
 
     def result(self, dt: float) -> dict:
+        active = self.v_cutout is not None
+        segs = [s.result(dt, self.v_cutout) for s in self.segments]
+        later = [s["recovery_s"] for s in segs[1:] if s["recovery_s"] is not None]
         out = {"max_slip_all_speeds": self.max_slip_all, "max_slip_above_10ms": self.max_slip_10,
-               "max_slip_active": self.max_slip_active if self.v_cutout is not None else None,
-               "time_above_lambda_max_s": self.time_above_10 if self.lambda_max is not None else None,
-               "time_above_lambda_max_active_s": (self.time_above_active if self.lambda_max is not None
-                                                  and self.v_cutout is not None else None),
-               "slip_rms_error": (math.sqrt(self.slip_err2 / self.n_braking)
-                                  if self.n_braking and self.lambda_star is not None else None),
+               "max_slip_active": self.max_slip_active if active else None,
+               "time_above_lambda_max_s": self.time_above_10,
+               "time_above_lambda_max_active_s": self.time_above_active if active else None,
+               "max_slip_ratio_active": self.max_ratio_active if active else None,
+               "wheel_lock_time_s": self.lock_s if active else None,
+               "jump_recovery_s": max(later) if later else None,
+               "slip_rms_error": math.sqrt(self.slip_err2 / self.n_braking) if self.n_braking else None,
                "mu_utilisation": self.mu_norm_sum / self.n_braking if self.n_braking else None,
                "airborne_max_pressure_kg": self.airborne_max_p}
         if self.first_braking is not None:
             window = slice(self.first_braking, self.last_braking + 1)
             out.update(_tracking(self.ref[window], self.act[window], self.cmd[window], dt, prefix="pressure_"))
-        return _finite(out)
+        out = _finite(out)
+        out["segments"] = [_finite(s) for s in segs]
+        return out
 
 
 class BenchMetrics:

@@ -14,6 +14,7 @@ import math
 
 from firmware.calibration import Cal, CalibrationError, make_time, to_q
 from firmware.fixedpoint import exp_q, satu16, sat32, clamp, I32_MAX
+from firmware.abs.friction import FrictionEstimator
 
 # ABS_STATUS.Mode value table (DBC VAL_)
 TOUCHDOWN_WAIT = 0
@@ -39,7 +40,7 @@ class AbsState:
     """Preallocated controller state (mutated in place by step)."""
 
     __slots__ = ("mode", "wow_cnt", "td_cnt", "gnd", "w_low", "ema_ok", "power_up", "lam_star", "qb2", "dmin", "bgain",
-                 "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf")
+                 "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf", "fr")
 
     def __init__(self) -> None:
         self.mode = TOUCHDOWN_WAIT
@@ -60,19 +61,17 @@ class AbsState:
         self.e_f = 0           # PID filtered slip error, Q16 (for the D term)
         self.pilot = 0         # last valid pilot demand, raw
         self.ovf = 0           # count of saturation events (diagnostic)
+        self.fr = None         # friction-peak estimator state (firmware.abs.friction)
 
 
 @make_time
-def _runway(cal: Cal):
+def _runway(cal: Cal) -> str:
     name = cal.raw("runway")
     runways = cal.table("runways")
-    if name not in runways:
-        raise CalibrationError(f"{cal.source}: key 'runway' must name a table of [runways], one of {', '.join(map(repr, runways))}, got {name!r}")
-    k = f"runways.{name}"
-    lam_ref = cal.num(f"{k}.lambda_ref", 0, 1, lo_open=True, hi_open=True)
-    lam_max = cal.num(f"{k}.lambda_max", lam_ref, 1, lo_open=True, hi_open=True)
-    return (name, cal.num(f"{k}.c1", 0, 10, lo_open=True), cal.num(f"{k}.c2", 0, 1000, lo_open=True),
-            cal.num(f"{k}.c3", 0, 10), lam_ref, lam_max)
+    if name != "auto" and name not in runways:
+        raise CalibrationError(f"{cal.source}: key 'runway' must be 'auto' (estimated online) or name a table of "
+                               f"[runways], one of {', '.join(map(repr, runways))}, got {name!r}")
+    return name
 
 
 class AbsController:
@@ -100,12 +99,11 @@ class AbsController:
         kl = 0.5 * cal.num(f"{v}.lift_coeff", 0, 10) * cal.num(f"{v}.air_density_kgm3", 0, 10) * cal.num(f"{v}.lift_area_m2", 0, 1000)
         kd = 0.5 * cal.num(f"{v}.drag_coeff", 0, 10) * cal.num(f"{v}.air_density_kgm3", 0, 10) * cal.num(f"{v}.drag_area_m2", 0, 1000)
         thrust = cal.num(f"{v}.residual_thrust_n", -1e5, 1e5)
-        self.runway, c1, c2, c3, lam_ref, lam_max = _runway(cal)
-        # on-board model constants
+        self.runway = _runway(cal)
         self._r24 = to_q(r, 24, f"{v}.wheel_radius_m")
-        self._c1 = to_q(c1, 16)
-        self._c2 = to_q(c2, 16)
-        self._c3 = to_q(c3, 16)
+        # the surface models: one known table, or the bank the friction-peak estimator selects from
+        self.estimator = FrictionEstimator(cal, self.runway, {"n": n, "r": r, "kb": kb, "bw": bw, "iw": iw, "a": a,
+                                                              "b": b, "h": h, "mg": m * g, "kl": kl}, period_us)
         self._mg16 = to_q(m * g, 16, "vehicle.mass_kg")
         self._kl16 = to_q(kl, 16)
         self._kd16 = to_q(kd, 16)
@@ -118,9 +116,6 @@ class AbsController:
         self._A2 = to_q(bw / kb, 24, f"{v}.axle_friction_nms")        # kg per rad/s
         self._A3 = to_q(iw / (kb * r * m), 24, f"{v}.kb_nm_per_kg")   # kg per N
         self._A4 = to_q(iw / (kb * r), 24, f"{v}.kb_nm_per_kg")       # kg s / m
-        # the runway table's lambda*, lambda_max: the slip targets at init (set_slip_targets may change them)
-        self._lam_ref28 = to_q(lam_ref, _REF_FRAC, f"runways.{self.runway}.lambda_ref")
-        self._lam_max28 = to_q(lam_max, _REF_FRAC, f"runways.{self.runway}.lambda_max")
         self._floor30 = max(1, to_q(cal.num("blf.barrier_floor", 0, 1, lo_open=True, hi_open=True), 30, "blf.barrier_floor"))
         sec = self.variant
         self._k1 = to_q(cal.num("blf.k1", 0, 1e4), 16, "blf.k1")
@@ -166,7 +161,9 @@ class AbsController:
         st = AbsState()
         st.mode = TOUCHDOWN_WAIT if self.enabled else OFF
         st.ema_ok = self._ema_rec_n     # the EMA is taken as healthy at power-up (no 50 ms start delay)
-        self.set_slip_targets(st, self._lam_ref28, self._lam_max28)
+        st.fr = self.estimator.init()
+        s = self.estimator.bank[st.fr.cls]
+        self.set_slip_targets(st, s.lam_star28, s.lam_max28)
         return st
 
     def set_slip_targets(self, st: AbsState, lam_star28: int, lam_max28: int) -> None:
@@ -177,6 +174,9 @@ class AbsController:
         lam_star28 = clamp(lam_star28, 1, one - 2)
         qb = clamp(lam_max28, lam_star28 + 1, one - 1) - lam_star28
         st.lam_star = lam_star28
+        if st.lam_r > lam_star28:
+            st.lam_r = lam_star28      # a lowered optimum: the reference does not stay above it
+            st.dlam_r = 0
         st.qb2 = (qb * qb + (1 << 23)) >> 24                               # Q32
         dmin = (st.qb2 * self._floor30) >> 30
         st.dmin = dmin if dmin > 0 else 1
@@ -251,6 +251,11 @@ class AbsController:
         else:
             mode = TOUCHDOWN_WAIT
         st.mode = mode
+        est = self.estimator
+        fr = st.fr
+        if est.auto and est.step(fr, mode == ANTISKID, v16, wr1, wr2, ws["Omega1"], ws["Omega2"], es["PressureFb"]):
+            s = est.bank[fr.cls]
+            self.set_slip_targets(st, s.lam_star28, s.lam_max28)
         if mode == ANTISKID:
             p16 = self._law(st, lam, v16, (ws["Omega1"] + ws["Omega2"]) << (15 - _W_FRAC), pilot16)
         elif mode == TOUCHDOWN_WAIT:
@@ -267,6 +272,7 @@ class AbsController:
                            "SlipRef": satu16((st.lam_r + (1 << 11)) >> (12 + _SLIP_SH)),
                            "FltWheelSpeed": flt_ws, "FltAircraftSpeed": flt_ac, "FltEmaStatus": flt_es,
                            "FltPilot": flt_pilot, "FltEmaReported": flt_rep},
+            "ABS_FRICTION": est.outputs(fr),
         }
         return st, out
 
@@ -324,9 +330,10 @@ class AbsController:
         if d < st.dmin:
             d = st.dmin
         # on-board model: mu(lambda), N_b (Eq 1), drag (Eq 2)
+        sf_ = self.estimator.bank[st.fr.cls]                                          # surface model in use
         lm = clamp(lam, 0, 1 << 16)
-        e = exp_q(-((self._c2 * lm) >> 16), 16)
-        mu = ((self._c1 * ((1 << 16) - e)) >> 16) - ((self._c3 * lm) >> 16)          # Q16
+        e = exp_q(-((sf_.c2 * lm) >> 16), 16)
+        mu = ((sf_.c1 * ((1 << 16) - e)) >> 16) - ((sf_.c3 * lm) >> 16)               # Q16
         vv = (v16 * v16) >> 16                                                         # m^2/s^2 Q16
         w_net = self._mg16 - ((self._kl16 * vv) >> 16)                                 # mg - F_L, N Q16
         if w_net < 0:

@@ -29,9 +29,15 @@ METRICS: dict[str, tuple[str, str]] = {
     "distance_vs_ideal": ("-", "stop_distance_m / ideal_stop_distance_m - 1"),
     "max_slip": ("-", "maximum slip while v > 10 m/s (both wheels)"),
     "max_slip_active": ("-", "maximum slip while v > v_cutout (the ABS's low-speed cut-out, 4 m/s): all of the ABS's range"),
-    "time_above_lambda_max_active_s": ("s", "time with slip >= lambda_max while v > v_cutout"),
-    "slip_rms_error": ("-", "RMS of slip - lambda_star while braking"),
-    "time_above_lambda_max_s": ("s", "time with slip >= lambda_max while v > 10 m/s"),
+    "time_above_lambda_max_active_s": ("s", "time with slip >= lambda_max of the surface under the aircraft while v > v_cutout"),
+    "slip_rms_error": ("-", "RMS of slip - lambda_star (of the surface under the aircraft) while braking"),
+    "time_above_lambda_max_s": ("s", "time with slip >= lambda_max of the surface under the aircraft while v > 10 m/s"),
+    "max_slip_ratio_active": ("-", "maximum of slip / lambda_max(surface under the aircraft) while v > v_cutout: < 1 = "
+                                   "always under the bound"),
+    "jump_recovery_s": ("s", "after each friction jump: from the aircraft reaching the new segment to the end of the "
+                             "last sample with slip >= its lambda_max (v > v_cutout), the worst jump; 0 if slip stayed "
+                             "under; none without a jump reached"),
+    "wheel_lock_time_s": ("s", "time with slip >= 0.95 (a locked wheel) while v > v_cutout"),
     "mu_utilisation": ("-", "mean of mu / mu*(runway at x) while braking (mean of both wheels)"),
     "airborne_max_pressure_kg": ("kg", "maximum true brake pressure while weight on wheels is false (plant.csv): "
                                        "touchdown protection; none if the wheels were loaded throughout"),
@@ -73,15 +79,25 @@ FAULT_METRICS: dict[str, tuple[str, str]] = {
 }
 METRICS.update(FAULT_METRICS)
 CONSTANTS: dict[str, str] = {
-    "lambda_star": "optimal slip of the ABS calibration's runway (calibration/abs.toml runways.*.lambda_ref)",
-    "lambda_max": "slip limit of the ABS calibration's runway (runways.*.lambda_max)",
-    "mu_star": "peak adhesion of the runway's first segment",
+    "lambda_star": "optimal slip of the surface under the aircraft (plant truth; per segment on a segmented runway)",
+    "lambda_max": "slip bound of the surface under the aircraft (plant_sim.tyre.LAMBDA_MAX: 0.2 dry, 0.07 icy, else "
+                  "1.25 lambda*; per segment on a segmented runway)",
+    "mu_star": "peak adhesion of the surface under the aircraft (per segment on a segmented runway)",
+    "lambda_star_calibration": "lambda_ref of the ABS calibration's runway table (the former lambda_star); none with "
+                               "runway = \"auto\"",
+    "lambda_max_calibration": "lambda_max of the ABS calibration's runway table (the former lambda_max); none with "
+                              "runway = \"auto\"",
     "v0": "initial speed, m/s",
     "v_cutout": "the ABS calibration's low-speed cut-out (logic.v_cutout_mps), m/s",
 }
 RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
-            "mu_utilisation", "airborne_max_pressure_kg"}
+            "mu_utilisation", "airborne_max_pressure_kg", "max_slip_ratio_active", "jump_recovery_s",
+            "wheel_lock_time_s"}
+# Evaluated once per runway segment the aircraft reached (a criterion using one of them holds on every segment):
+# the slip metrics and the surface's constants of that segment (summary.json metrics "segments").
+PER_SEGMENT = ("max_slip", "max_slip_active", "time_above_lambda_max_s", "time_above_lambda_max_active_s",
+               "lambda_star", "lambda_max", "mu_star")
 
 
 def names() -> set[str]:
@@ -94,7 +110,11 @@ def run_constants(cfg: RunConfig) -> dict:
     from tools.nodes.build import run_limits
 
     plant_cfg = load_config(path=cfg.plant_config, runway=cfg.runway)
-    return {"v0": cfg.speed, "mu_star": plant_cfg.runway.segments[0].mu_star, **run_limits(cfg)}
+    first = plant_cfg.runway.segments[0]
+    cal = run_limits(cfg)
+    return {"v0": cfg.speed, "mu_star": first.mu_star, "lambda_star": first.lambda_star, "lambda_max": first.lambda_max,
+            "lambda_star_calibration": cal["lambda_star"], "lambda_max_calibration": cal["lambda_max"],
+            "v_cutout": cal["v_cutout"]}
 
 
 # ----------------------------------------------------------------------------- reading the run folder
@@ -121,6 +141,8 @@ _RUN_METRICS = {"max_slip": "max_slip_above_10ms", "max_slip_active": "max_slip_
                 "time_above_lambda_max_s": "time_above_lambda_max_s",
                 "time_above_lambda_max_active_s": "time_above_lambda_max_active_s", "slip_rms_error": "slip_rms_error",
                 "mu_utilisation": "mu_utilisation", "pressure_rms_error_kg": "pressure_rms_error_kg",
+                "max_slip_ratio_active": "max_slip_ratio_active", "jump_recovery_s": "jump_recovery_s",
+                "wheel_lock_time_s": "wheel_lock_time_s",
                 "pressure_max_error_kg": "pressure_max_error_kg", "phase_lag_ms": "phase_lag_ms",
                 "chattering_p_kg": "chattering_p_kg", "chattering_i_a": "chattering_i_a",
                 "airborne_max_pressure_kg": "airborne_max_pressure_kg"}
@@ -156,6 +178,10 @@ def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
             m["distance_vs_ideal"] = m["stop_distance_m"] / ideal - 1.0
         for name, key in _RUN_METRICS.items():
             m[name] = run.get(key)
+        segs = [s for s in run.get("segments") or [] if s.get("entered_s") is not None]
+        if len(segs) > 1:
+            m["segments"] = [{k: s.get(k) for k in ("x_start_m", "preset", "entered_s", "v_enter_mps", "recovery_s",
+                                                    "wheel_lock_s", *PER_SEGMENT)} for s in segs]
     else:
         for name, key in _BENCH_METRICS.items():
             m[name] = summary.get(key)

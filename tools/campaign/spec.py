@@ -557,11 +557,13 @@ def constants(values: Mapping) -> dict:
 
     first = make_runway(runway_spec(values["runway"])).segments[0]
     out = {"v0": float(values["speed"]), "mu_star": first.mu_star, "lambda_star": None, "lambda_max": None,
-           "v_cutout": None}
+           "lambda_star_calibration": None, "lambda_max_calibration": None, "v_cutout": None}
     if values["mode"] == "run":
         cal = abs_calibration(values)
         table = cal["runways"].get(cal["runway"], {})
-        out["lambda_star"], out["lambda_max"] = table.get("lambda_ref"), table.get("lambda_max")
+        out["lambda_star"], out["lambda_max"] = first.lambda_star, first.lambda_max     # the surface's (first segment)
+        out["lambda_star_calibration"] = table.get("lambda_ref")
+        out["lambda_max_calibration"] = table.get("lambda_max")
         out["v_cutout"] = cal.get("logic", {}).get("v_cutout_mps")
     return out
 

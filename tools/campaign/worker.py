@@ -84,14 +84,27 @@ def build_run_config(sc: Scenario, run_dir: Path) -> tuple[RunConfig, bool]:
 
 
 def evaluate(sc: Scenario, metrics: dict) -> list[dict]:
+    """Every criterion of the scenario. On a segmented runway a criterion that uses a per-segment name (slip
+    metrics, lambda_max, lambda_star, mu_star: tools/campaign/metrics.py PER_SEGMENT) is evaluated on each
+    segment the aircraft reached, with that segment's values, and holds when it holds on all of them."""
+    from tools.campaign.metrics import PER_SEGMENT
+
     results = []
+    segments = metrics.get("segments") or []
     for expr in sc.values["criteria"]:
-        try:
-            ok = crit.evaluate(expr, metrics)
-            detail = ", ".join(f"{n} = {_short(metrics.get(n))}" for n in sorted(crit.names(expr)))
-            results.append({"expr": expr, "passed": ok, "detail": detail})
-        except crit.MissingMetric as exc:
-            results.append({"expr": expr, "passed": False, "detail": f"{exc.name} has no value in this run"})
+        used = crit.names(expr)
+        envs = ([(f"{s['preset']} from {s['x_start_m']:g} m", {**metrics, **{k: s.get(k) for k in PER_SEGMENT}})
+                 for s in segments] if segments and used & set(PER_SEGMENT) else [("", metrics)])
+        ok, details = True, []
+        for label, env in envs:
+            try:
+                passed = crit.evaluate(expr, env)
+                detail = ", ".join(f"{n} = {_short(env.get(n))}" for n in sorted(used))
+            except crit.MissingMetric as exc:
+                passed, detail = False, f"{exc.name} has no value in this run"
+            ok = ok and passed
+            details.append(f"{label}: {detail}" if label else detail)
+        results.append({"expr": expr, "passed": ok, "detail": "; ".join(details)})
     return results
 
 

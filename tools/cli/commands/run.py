@@ -25,8 +25,8 @@ def add_run_args(parser) -> None:
     """The options of `abs-hil run` (also those of its alias `abs-hil fault-run`)."""
     add_scenario_args(parser)
     parser.add_argument("--abs", dest="abs_variant", default="blf", choices=ABS_VARIANTS, help="ABS controller")
-    parser.add_argument("--abs-runway", help="runway the ABS's on-board model is calibrated for "
-                        "(default: the plant's runway)")
+    parser.add_argument("--abs-runway", help="runway the ABS's on-board model is calibrated for, or 'auto': "
+                        "estimated online from a conservative prior (default: the plant's runway, known)")
     add_fault_args(parser)
     busopts.add_run_args(parser)
 
