@@ -293,19 +293,13 @@ def build_config(values: Mapping[str, Any]) -> PlantConfig:
 
 
 def _read_toml(path: str) -> dict[str, Any]:
+    from tools.errors import UserError
+    from tools.tomlio import load_toml     # the project's one TOML loader (tomllib or tomli, every failure one line)
+
     try:
-        import tomllib  # Python 3.11+
-    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} not found; check the path") from None
-    except IsADirectoryError:
-        raise ConfigError(f"config file {path} is a directory; give a .toml file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML ({exc}); fix the syntax") from None
+        return load_toml(path, f"plant config file {path}")
+    except UserError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def load_config(path: str | None = None, runway: "str | Sequence[tuple[float, str]] | None" = None,

@@ -60,7 +60,7 @@ def ramp(p_final_kg: float, t_ramp: float, t_start: float = 0.0, p_initial_kg: f
 def from_csv(path: str, column: str | None = None) -> Profile:
     """Read a CSV with a header: column 't' (s) and the value column (`column`, default: the first other one)."""
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8") as fh:
             reader = csv.DictReader(fh)
             fields = [f.strip() for f in (reader.fieldnames or [])]
             if "t" not in fields:
@@ -87,6 +87,12 @@ def from_csv(path: str, column: str | None = None) -> Profile:
                 vs.append(v)
     except FileNotFoundError:
         raise ConfigError(f"profile file {path} not found; check the path") from None
+    except IsADirectoryError:
+        raise ConfigError(f"profile {path} is a folder; give a CSV file with columns t,p_brake") from None
+    except (UnicodeDecodeError, csv.Error):
+        raise ConfigError(f"profile {path} is not a text CSV file; give a CSV file with columns t,p_brake") from None
+    except OSError as exc:
+        raise ConfigError(f"profile {path}: {exc.strerror}; give a readable CSV file") from None
     if not ts:
         raise ConfigError(f"profile {path} has no data rows; add rows of t,{col}")
     return Profile(ts, vs, name=f"profile {path}")

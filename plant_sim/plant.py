@@ -48,14 +48,17 @@ def _quant(v: float, res: float, lo: float, hi: float) -> float:
     return v
 
 
+V0_MAX_MPS = 200.0      # the highest initial speed the plant accepts (Table 2's aircraft lands at 72 m/s)
+
+
 class Plant:
     """Aircraft + n back wheels + one EMA. Brake demand either through the EMA (motor current command,
     `set_motor_current_cmd`) or directly at the brake (`set_brake_pressure`, EMA bypassed); the last call
     selects the mode."""
 
     def __init__(self, cfg: PlantConfig, v0: float = 72.0, seed: int = 0, omega0: float | None = None):
-        if isinstance(v0, bool) or not isinstance(v0, (int, float)) or not math.isfinite(v0) or v0 < 0 or v0 > 200:
-            raise ConfigError(f"v0 = {v0!r} m/s is not a valid initial speed; use 0 <= v0 <= 200")
+        if isinstance(v0, bool) or not isinstance(v0, (int, float)) or not math.isfinite(v0) or v0 < 0 or v0 > V0_MAX_MPS:
+            raise ConfigError(f"v0 = {v0!r} m/s is not a valid initial speed; use 0 <= v0 <= {V0_MAX_MPS:g}")
         self.cfg = cfg
         c = cfg
         self.n = c.n

@@ -104,7 +104,8 @@ def test_channel_without_interface_from_the_real_entry_point(abs_hil, run_args):
     proc = abs_hil(*run_args, "-c", "vcan0", timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [
-        "abs-hil run: error: -c/--channel needs -i/--interface: the default bus names its channels itself"]
+        "abs-hil run: error: -c/--channel needs -i/--interface (e.g. -i socketcan -c vcan0): the run's own default "
+        "bus names its channels brake and actuator"]
 
 
 @pytest.mark.parametrize("item", ["socket", "=x", "nokey"])

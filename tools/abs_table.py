@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import tomllib
 from typing import Mapping
 
 from firmware.abs import ANTISKID
 from tools import metrics
 from tools.closedloop import CAL_DIR, simulate
+from tools.tomlio import load_toml
 
 CALIBRATIONS = {"default": CAL_DIR / "abs.toml", "paper": CAL_DIR / "abs-paper.toml"}
 SPEEDS = (30.0, 50.0, 72.0)
@@ -28,8 +28,7 @@ V_BRAKING = 10.0
 
 
 def calibration(name: str) -> dict:
-    with open(CALIBRATIONS[name], "rb") as fh:
-        return tomllib.load(fh)
+    return load_toml(CALIBRATIONS[name])
 
 
 def slip_metrics(runway: str, v0: float, variant: str, cal: Mapping, extra: Mapping | None = None) -> dict:

@@ -212,8 +212,14 @@ def _flush(client: _Client, poller: select.poll) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv:
-        print("usage: python -m tools.busserver SOCKET_PATH [READY_FD [PARENT_FD|-]] [--realtime]", file=sys.stderr)
+        print("usage: python -m tools.busserver SOCKET_PATH [READY_FD [PARENT_FD|-]] [--realtime] [--remove-dir]",
+              file=sys.stderr)
         return 2
+    from tools.lifecycle import die_with_parent
+
+    die_with_parent()                 # ends with its launcher, however that died
+    remove_dir = "--remove-dir" in argv
+    argv = [a for a in argv if a != "--remove-dir"]
     ready_fd = int(argv[1]) if len(argv) > 1 else None
     parent_fd = int(argv[2]) if len(argv) > 2 and argv[2] != "-" else None
     note = b""
@@ -223,7 +229,14 @@ def main(argv: list[str] | None = None) -> int:
         from tools.nodes import rt
 
         note = json.dumps(rt.configure("server")).encode()
-    serve(argv[0], ready_fd, parent_fd=parent_fd, ready_note=note)
+    try:
+        serve(argv[0], ready_fd, parent_fd=parent_fd, ready_note=note)
+    finally:
+        if remove_dir:                # the launcher's private folder of the socket (empty once it is unlinked)
+            try:
+                os.rmdir(os.path.dirname(os.path.abspath(argv[0])))
+            except OSError:
+                pass
     return 0
 
 

@@ -419,13 +419,22 @@ def _explain_open_failure(spec: BusSpec, exc: BaseException) -> str:
 
 
 def python_can_config() -> tuple[str | None, str | None]:
-    """(interface, channel) from python-can's config file or CAN_INTERFACE/CAN_CHANNEL, if set."""
+    """(interface, channel) from python-can's config file (~/.canrc, ./can.ini, ...) or CAN_INTERFACE/CAN_CHANNEL,
+    if set; an unknown interface or an unreadable file there is the user's to fix (UserError), not ignored."""
     try:
-        config = can.util.load_config()
-    except (can.CanInterfaceNotImplementedError, can.CanError, ValueError, OSError):
-        return None, None
+        config = dict(can.util.load_file_config())
+    except (UnicodeDecodeError, ValueError, OSError, can.CanError) as exc:
+        raise UserError(f"python-can's config file (~/.canrc or can.ini) cannot be read ({type(exc).__name__}: "
+                        f"{exc}); fix or remove it") from None
+    from_env = can.util.load_environment_config()
+    config.update(from_env)
+    interface = config.get("interface") or config.get("bustype")
+    if interface is not None and not known_interface(str(interface)):
+        where = "CAN_INTERFACE" if "interface" in from_env else "python-can's config file (~/.canrc or can.ini)"
+        raise UserError(f"{where} names an unknown CAN interface '{interface}': use one of "
+                        f"{', '.join(sorted(valid_interfaces()))}, or remove it for the default bus")
     channel = config.get("channel")
-    return config.get("interface"), (str(channel) if channel is not None else None)
+    return (str(interface) if interface else None), (str(channel) if channel is not None else None)
 
 
 def valid_interfaces() -> frozenset[str]:

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from tools.faults import INTRUDER_TYPES, NODE_TYPES, tick_of
-from tools.launcher import READY_TIMEOUT_S, NodeProcess, _describe_death, await_controllers, launch
+from tools.launcher import READY_TIMEOUT_S, NodeProcess, _describe_death, await_controllers, launch, node_env
 from tools.nodes.process import RESTART_EXIT
 from tools.scenario import RunConfig
 
@@ -44,9 +44,7 @@ class FaultNodeProcess(NodeProcess):
         self.role = role
         self.stderr_path = out / f"node-{role}.stderr.log"
         self._stderr = open(self.stderr_path, "a")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        if restart:
-            env["ABS_HIL_RESTART"] = "1"
+        env = node_env({"ABS_HIL_RESTART": "1"} if restart else None)
         self.proc = subprocess.Popen([sys.executable, "-m", "tools.nodes", role, str(cfg_path)],
                                      stdout=subprocess.PIPE, stderr=self._stderr, start_new_session=True, env=env)
 
@@ -60,13 +58,14 @@ def planned_exit(cfg: RunConfig, role: str) -> dict[int, str]:
     return codes
 
 
-def run_with_faults(cfg: RunConfig, start_server: bool) -> dict:
+def run_with_faults(cfg: RunConfig, start_server: bool, progress=None) -> dict:
     """tools.launcher.launch with the fault nodes (intruders) as extra processes, planned deaths and
     restarts handled by the watcher, and the fault report added to the summary."""
     out = Path(cfg.out)
     events: list[str] = []
     summary, exit_codes = launch(cfg, start_server, extra_roles=list(cfg.fault_nodes), node_class=FaultNodeProcess,
-                                 watch=lambda nodes, cfg_path: _watch(cfg, nodes, cfg_path, out, events))
+                                 watch=lambda nodes, cfg_path: _watch(cfg, nodes, cfg_path, out, events),
+                                 progress=progress)
     for role in cfg.fault_nodes:
         path = out / f"node-{role}.json"
         st = json.loads(path.read_text()) if path.exists() else {"name": role}

@@ -26,6 +26,15 @@ READY_TIMEOUT_S = float(os.environ.get("ABS_HIL_READY_TIMEOUT", "300" if os.envi
 STOP_GRACE_S = 5.0
 
 
+def node_env(extra: dict | None = None) -> dict:
+    """A node process's environment: ours, this process as its parent (it dies with us: tools/lifecycle.py), and
+    the plant's progress lines on (read by `follow_progress`)."""
+    from tools.lifecycle import child_env
+    from tools.nodes.process import PROGRESS_ENV
+
+    return child_env({**os.environ, "PYTHONUNBUFFERED": "1", PROGRESS_ENV: "1", **(extra or {})})
+
+
 class NodeProcess:
     def __init__(self, role: str, cfg_path: Path, out: Path) -> None:
         self.role = role
@@ -33,8 +42,7 @@ class NodeProcess:
         self._stderr = open(self.stderr_path, "w")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "tools.nodes", role, str(cfg_path)],
-            stdout=subprocess.PIPE, stderr=self._stderr, start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            stdout=subprocess.PIPE, stderr=self._stderr, start_new_session=True, env=node_env(),
         )
 
     def wait_ready(self, timeout: float) -> None:
@@ -91,9 +99,16 @@ class BusServer:
         self.dir = tempfile.mkdtemp(prefix="abs-hil-bus-")
         self.path = os.path.join(self.dir, "bus.sock")
         read_fd, write_fd = os.pipe()
-        args = [sys.executable, "-m", "tools.busserver", self.path, str(write_fd), "-"] + (["--realtime"] * realtime)
-        self.proc = subprocess.Popen(args, pass_fds=(write_fd,), start_new_session=True)
+        # the server also watches a pipe of ours: its other end closes when we die, on any system
+        self._parent_r, self._parent_w = os.pipe()
+        args = [sys.executable, "-m", "tools.busserver", self.path, str(write_fd), str(self._parent_r),
+                "--remove-dir"] + (["--realtime"] * realtime)
+        from tools.lifecycle import child_env
+
+        self.proc = subprocess.Popen(args, pass_fds=(write_fd, self._parent_r), start_new_session=True,
+                                     env=child_env())
         os.close(write_fd)
+        os.close(self._parent_r)
         import select
 
         ready, _, _ = select.select([read_fd], [], [], 30.0)
@@ -112,10 +127,42 @@ class BusServer:
                 self.proc.wait(STOP_GRACE_S)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
+                self.proc.wait()
+        if self._parent_w is not None:
+            os.close(self._parent_w)
+            self._parent_w = None
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
+RUN_MARKERS = ("run_config.json", "summary.json")
+
+
+def is_run_folder(out: Path) -> bool:
+    return out.is_dir() and any((out / m).exists() for m in RUN_MARKERS)
+
+
+def claim_out(out: Path, overwrite: bool) -> None:
+    """`--out` of a command line run: a new or empty folder, or (with --overwrite) an earlier run's folder,
+    emptied first so that no file of the earlier run (a bus.asc beside the new bus.log) is left in it."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a folder")
+    if not is_run_folder(out):
+        return
+    if not overwrite:
+        raise UserError(f"--out {out} holds an earlier run: add --overwrite to replace it, or give another folder")
+    for entry in out.iterdir():
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+        except OSError as exc:
+            raise UserError(f"cannot clear --out {out} ({entry.name}: {exc.strerror}); remove it by hand") from exc
+
+
 def prepare_out(out: Path) -> Path:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -144,10 +191,33 @@ def preflight(cfg: RunConfig) -> None:
             open_port(spec, name).close()
 
 
-def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, watch=None):
+def follow_progress(plant: NodeProcess, progress) -> "threading.Thread":
+    """Read the plant's progress lines ("t <ticks>", tools/nodes/process.py) until it exits, calling
+    `progress(simulated seconds)` for each (if given); always drains the pipe so that the plant never blocks."""
+    import threading
+
+    from tools.frames import BASE_PERIOD_MS
+
+    def follow() -> None:
+        try:
+            for line in plant.proc.stdout:
+                if progress is not None and line.startswith(b"t "):
+                    try:
+                        progress(int(line[2:]) * BASE_PERIOD_MS / 1000.0)
+                    except ValueError:
+                        pass
+        except (OSError, ValueError):    # the pipe was closed under us: the run is over
+            pass
+
+    thread = threading.Thread(target=follow, name="plant-progress", daemon=True)
+    thread.start()
+    return thread
+
+
+def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, watch=None, progress=None):
     """Start the bus server (if asked), the controllers and `extra_roles`, then the plant; watch them with
     `watch(nodes, cfg_path)` (default: stop at the first unexpected death); stop them all; write the summary.
-    Returns (summary, exit code per role)."""
+    `progress(simulated seconds)` is called as the plant's time advances. Returns (summary, exit code per role)."""
     node_class = node_class or NodeProcess
     out = prepare_out(Path(cfg.out))
     preflight(cfg)
@@ -161,7 +231,8 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     failure: str | None = None
     interrupted = False
     started = time.monotonic()
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    follower = None
     try:
         for role in list(cfg.controller_roles) + list(extra_roles):
             nodes.append(node_class(role, cfg_path, out))
@@ -170,16 +241,20 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
         plant = node_class("plant", cfg_path, out)
         nodes.insert(0, plant)
         plant.wait_ready(READY_TIMEOUT_S)
+        follower = follow_progress(plant, progress)
         failure = watch(nodes, cfg_path) if watch else _watch(nodes)
     except NodeDied as exc:
         failure = _describe_death(exc.node)
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         _stop_all(nodes)
         if server is not None:
             server.stop()
+        if follower is not None:
+            follower.join(STOP_GRACE_S)
         for node in nodes:
             node.close()
     wall = time.monotonic() - started

@@ -27,7 +27,23 @@ def build_nodes(cfg: RunConfig, db: BusDatabase, inproc: build.InProcess | None 
     return plant, controllers
 
 
-def run_mil(cfg: RunConfig) -> dict:
+def _ticking(progress, every: int = 100):
+    """engine.run_inprocess's should_exit, reporting the simulated time to `progress` every `every` ticks."""
+    from tools.frames import BASE_PERIOD_MS
+
+    count = 0
+
+    def check() -> bool:
+        nonlocal count
+        count += 1
+        if count % every == 0:
+            progress(count * BASE_PERIOD_MS / 1000.0)
+        return False
+
+    return check
+
+
+def run_mil(cfg: RunConfig, progress=None) -> dict:
     out = prepare_out(Path(cfg.out))
     preflight(cfg)
     cfg.save(out / "run_config.json")
@@ -53,7 +69,7 @@ def run_mil(cfg: RunConfig) -> dict:
         else:
             plant, controllers = build_nodes(cfg, db, build.InProcess(write_files=True))
             loop_started = time.monotonic()
-            engine.run_inprocess(plant, controllers)
+            engine.run_inprocess(plant, controllers, _ticking(progress) if progress else (lambda: False))
             loop_s = time.monotonic() - loop_started
     finally:
         shared = {"pid": os.getpid(), "cpu_time_s": round(time.process_time(), 3),   # one process for all

@@ -8,17 +8,18 @@ from tools.scenario import RunConfig
 IN_ONE_PROCESS = ("inprocess", "virtual")
 
 
-def run(cfg: RunConfig, start_server: bool) -> dict:
-    """Run `cfg` to its end; returns the summary (also written to OUT/summary.json)."""
+def run(cfg: RunConfig, start_server: bool, progress=None) -> dict:
+    """Run `cfg` to its end; returns the summary (also written to OUT/summary.json). `progress(simulated
+    seconds)`, if given, is called as the run's time advances (every 0.1 s simulated)."""
     if any(spec.get("interface") in IN_ONE_PROCESS for spec in cfg.buses.values()):
         from tools.mil import run_mil
 
-        return run_mil(cfg)
+        return run_mil(cfg, progress)
     if cfg.faults:
         from tools.faultrun import run_with_faults
 
-        return run_with_faults(cfg, start_server)
+        return run_with_faults(cfg, start_server, progress)
     from tools.launcher import launch
 
-    summary, _codes = launch(cfg, start_server)
+    summary, _codes = launch(cfg, start_server, progress=progress)
     return summary

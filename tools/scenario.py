@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -11,6 +12,112 @@ from tools.errors import UserError
 ABS_VARIANTS = ("blf", "pid")
 EMA_VARIANTS = ("pftsmc-fuzzy", "pftsmc", "pid", "pid-discrete")
 SIGNALS = ("sine", "triangle", "step")
+PILOT_MAX_KG = 4000.0      # the pilot demand and the signal generator's range (the DBC's PilotDemand tops at 4095.9)
+SAMPLES_PER_PERIOD = 10    # the EMA bench's signal needs this many PRESSURE_CMD frames per period
+
+
+@dataclass(frozen=True)
+class Limit:
+    """A run option's allowed values: (low, high], or [low, high] when `closed`; its CLI flag, campaign field."""
+
+    low: float
+    high: float
+    closed: bool
+    unit: str
+    flag: str | None
+    field: str | None
+    what: str
+
+
+def _limits() -> dict[str, Limit]:
+    from plant_sim.plant import V0_MAX_MPS
+
+    return {
+        "speed": Limit(0.0, V0_MAX_MPS, False, "m/s", "--speed", "speed", "initial speed (the plant's limit)"),
+        "duration": Limit(0.0, 3600.0, False, "s", "--duration", "duration", "simulated time"),
+        "max_duration": Limit(0.0, 3600.0, False, "s", None, "max_duration", "cap of a run until standstill"),
+        "pilot_demand_kg": Limit(0.0, PILOT_MAX_KG, True, "kg", "--pilot", "pilot_kg", "pilot brake demand"),
+        "tick_timeout_s": Limit(0.0, 600.0, False, "s", "--tick-timeout", "tick_timeout",
+                                "lockstep wait for the nodes' answers"),
+        "freq": Limit(0.0, 1000.0, False, "Hz", "--freq", "freq", "signal frequency"),
+        "low": Limit(0.0, PILOT_MAX_KG, True, "kg", "--low", "low", "signal low value"),
+        "high": Limit(0.0, PILOT_MAX_KG, False, "kg", "--high", "high", "signal high value"),
+    }
+
+
+LIMITS = _limits()
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def limit_error(name: str, value, style: str = "cli") -> str | None:
+    """None if `value` is allowed for RunConfig field `name`, else the one-line reason, naming the CLI flag
+    (style "cli") or the campaign field (style "campaign"). The one check of the CLI, campaigns and the pytest
+    fixture (which goes through campaigns)."""
+    lim = LIMITS[name]
+    label = (f"{lim.flag} {value!r}" if style == "cli" and lim.flag else
+             f"field '{lim.field}' = {value!r}" if lim.field else f"{name} = {value!r}")
+    span = f"{'[' if lim.closed else '('}{lim.low:g}, {lim.high:g}] {lim.unit}"
+    if not _number(value) or not math.isfinite(value):
+        return f"{label} is not a finite number: give the {lim.what} in {span}"
+    if not ((lim.low <= value) if lim.closed else (lim.low < value)) or value > lim.high:
+        return f"{label} is out of range: give the {lim.what} in {span}"
+    return None
+
+
+def bench_min_duration(freq: float) -> float:
+    """The shortest EMA bench whose metrics window (after the settle time, tools/runmetrics.py) holds one period
+    of the signal."""
+    from tools.runmetrics import EMA_SETTLE_S
+
+    period = 1.0 / freq
+    return 2.0 * period if 2.0 * period < 2.0 * EMA_SETTLE_S else EMA_SETTLE_S + period
+
+
+def bench_max_freq() -> float:
+    """The highest signal frequency with SAMPLES_PER_PERIOD pressure commands per period (the DBC's cycle)."""
+    from tools.frames import BASE_PERIOD_MS, BusDatabase
+
+    cycle_s = BusDatabase.shared()["PRESSURE_CMD"].period_ticks * BASE_PERIOD_MS / 1000.0
+    return 1.0 / (SAMPLES_PER_PERIOD * cycle_s)
+
+
+def check_run_fields(values: dict, style: str = "cli") -> None:
+    """Raise UserError (one line) for the first run option out of its limits; `values` has RunConfig field names
+    (missing ones are not checked)."""
+    for name in LIMITS:
+        if name in values and values[name] is not None:
+            error = limit_error(name, values[name], style)
+            if error:
+                raise UserError(error)
+    def label(name: str) -> str:
+        lim = LIMITS.get(name)
+        if style == "cli":
+            return f"{lim.flag if lim else '--' + name} {values[name]!r}"
+        return f"field '{lim.field if lim else name}' = {values[name]!r}"
+
+    mode = values.get("mode", "run")
+    freq = values.get("freq")
+    if mode == "ema-bench" and freq is not None:
+        top = bench_max_freq()
+        if freq > top:
+            raise UserError(f"{label('freq')} Hz is too fast for the bench: the pressure command comes every "
+                            f"{1000 / (SAMPLES_PER_PERIOD * top):g} ms, give at most {top:g} Hz "
+                            f"({SAMPLES_PER_PERIOD} commands per period)")
+        low, high = values.get("low"), values.get("high")
+        if low is not None and high is not None and not high > low:
+            raise UserError(f"{label('high')} must be above {label('low').replace('field ', '')} (kg)")
+        duration = values.get("duration")
+        if duration is not None and duration < bench_min_duration(freq) - 1e-9:
+            need = bench_min_duration(freq)
+            raise UserError(f"{label('duration')} s is too short "
+                            f"for the bench's metrics (they start after the settle time and need one period of "
+                            f"the {freq:g} Hz signal): give at least {need:g} s")
+    seed = values.get("seed")
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0):
+        raise UserError(f"{label('seed')}: give a whole number >= 0")
 
 
 @dataclass
@@ -64,16 +171,15 @@ class RunConfig:
             raise UserError(f"unknown EMA controller '{self.ema_variant}': use one of {', '.join(EMA_VARIANTS)}")
         if self.signal not in SIGNALS:
             raise UserError(f"unknown signal '{self.signal}': use one of {', '.join(SIGNALS)}")
-        if self.speed <= 0 or self.speed > 250:
-            raise UserError(f"--speed {self.speed} is out of range: give an initial speed in (0, 250] m/s")
-        if self.duration is not None and not 0 < self.duration <= 3600:
-            raise UserError(f"--duration {self.duration} is out of range: give (0, 3600] seconds")
+        check_run_fields(asdict(self))
         if self.pilot_profile is not None:
             points = self.pilot_profile
             if not points or not all(isinstance(p, (list, tuple)) and len(p) == 2 for p in points):
                 raise UserError("pilot profile: give [[t_s, kg], ...] points, e.g. [[0, 0], [1, 150]]")
-            if any(not 0 <= float(p[1]) <= 4000 for p in points):
-                raise UserError("pilot profile: demands must be within [0, 4000] kg")
+            if any(not all(_number(x) and math.isfinite(x) for x in p) for p in points):
+                raise UserError("pilot profile: times and demands must be finite numbers")
+            if any(not 0 <= float(p[1]) <= PILOT_MAX_KG for p in points):
+                raise UserError(f"pilot profile: demands must be within [0, {PILOT_MAX_KG:g}] kg")
             if any(float(b[0]) < float(a[0]) for a, b in zip(points, points[1:])):
                 raise UserError("pilot profile: times must not decrease; sort the points by t")
         if not self.log_name.endswith((".log", ".asc", ".blf")):

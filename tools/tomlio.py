@@ -20,6 +20,8 @@ def load_toml(path: str | Path, what: str | None = None) -> dict:
     what = what or f"TOML file {path}"
     try:
         text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{what} not found: check the path") from None
     except IsADirectoryError:
         raise UserError(f"{what} is a folder: give a TOML file") from None
     except UnicodeDecodeError:

@@ -18,6 +18,8 @@ from typing import Callable, Iterable
 
 from tools.campaign.spec import Campaign, CampaignError, Scenario, fingerprint
 from tools.campaign.worker import SCENARIO_DIR, scenario_dir, write_atomic
+from tools.lifecycle import child_env
+from tools.progress import CampaignProgress
 
 POLL_S = 0.1
 CONNECT_TIMEOUT_S = 10.0
@@ -48,43 +50,7 @@ def missing_result(sc: Scenario, why: str) -> dict:
 
 
 # ----------------------------------------------------------------------------- progress
-class Progress:
-    def __init__(self, total: int, done: int = 0, stream=None, enabled: bool = True):
-        self.total, self.done = total, done
-        self.counts = {"pass": 0, "fail": 0, "error": 0}
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.t0 = time.monotonic()
-        self.running = 0
-
-    def add_kept(self, block: dict) -> None:
-        self.counts[block["status"]] = self.counts.get(block["status"], 0) + 1
-
-    def update(self, block: dict | None = None, running: int | None = None) -> None:
-        if running is not None:
-            self.running = running
-        if block is not None:
-            self.done += 1
-            self.counts[block["status"]] = self.counts.get(block["status"], 0) + 1
-        if not self.enabled:
-            return
-        width = 30
-        filled = int(width * self.done / self.total) if self.total else width
-        bar = "#" * filled + "-" * (width - filled)
-        line = (f"[{bar}] {self.done}/{self.total}  pass {self.counts['pass']} fail {self.counts['fail']} "
-                f"error {self.counts['error']}  running {self.running}  {time.monotonic() - self.t0:.0f} s")
-        if self.tty:
-            self.stream.write("\r" + line)
-            self.stream.flush()
-        elif block is not None:
-            self.stream.write(f"{line}  {block['status']:5s} {block['id']}\n")
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+Progress = CampaignProgress          # the bar of tools/progress.py (name kept for callers)
 
 
 # ----------------------------------------------------------------------------- local pool
@@ -101,7 +67,7 @@ class WorkerProc:
         self.log = open(self.dir / "worker.log", "w")
         self.proc = subprocess.Popen([sys.executable, "-m", "tools.campaign.worker", str(task)],
                                      stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                     env=child_env({**os.environ, "PYTHONUNBUFFERED": "1"}))
         self.descendants: dict[int, float] = {}
         self._last_scan = 0.0
 
@@ -171,7 +137,7 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
     queue = list(pending)
     running: list[WorkerProc] = []
     interrupted = False
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         while queue or running:
             while queue and len(running) < workers:
@@ -184,6 +150,7 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
                     block = w.result(out_root)
                     on_result(block)
                     progress.update(block, running=len(running))
+            progress.tick()
             time.sleep(POLL_S)
     except KeyboardInterrupt:
         interrupted = True
@@ -200,7 +167,8 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
             if block.get("complete"):
                 on_result(block)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return interrupted
 
 

@@ -13,13 +13,13 @@ import json
 import math
 import random
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from tools.campaign import criteria as crit
 from tools.errors import UserError
+from tools.tomlio import load_toml
 from tools.scenario import ABS_VARIANTS, EMA_VARIANTS, SIGNALS
 
 MODES = ("run", "ema-bench")
@@ -39,7 +39,7 @@ FIELDS: dict[str, tuple[tuple, str]] = {
     "description": ((str,), "free text"),
     "mode": ((str,), f"one of {', '.join(MODES)}"),
     "runway": ((str, list), "a preset (plant_sim.PRESETS), 'dry,400:icy', or [[0, \"dry\"], [400, \"icy\"]]"),
-    "speed": (NUM, "initial speed in (0, 250] m/s"),
+    "speed": (NUM, "initial speed in (0, 200] m/s"),
     "duration": (NUM, "simulated seconds in (0, 3600]; leave out to run until standstill"),
     "max_duration": (NUM, "cap of a run until standstill, s"),
     "abs": ((str,), f"ABS controller, one of {', '.join(ABS_VARIANTS)}"),
@@ -123,11 +123,9 @@ def load_campaign(path: str | Path) -> Campaign:
     if not p.exists():
         raise CampaignError(f"campaign file {p} does not exist: give the path of a .toml campaign file")
     try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{p}: not valid TOML ({exc}); fix the line it names") from None
-    except UnicodeDecodeError:
-        raise CampaignError(f"{p}: not a text file; give a UTF-8 TOML campaign file") from None
+        data = load_toml(p, f"campaign file {p}")
+    except UserError as exc:
+        raise CampaignError(str(exc)) from None
     return parse_campaign(data, str(p), root=str(p.parent))
 
 
@@ -147,6 +145,9 @@ def parse_campaign(data: Mapping, path: str = "<memory>", root: str = ".") -> Ca
     """Validate a parsed campaign (or single-scenario) file and expand its sweeps into scenarios."""
     if not isinstance(data, Mapping):
         raise CampaignError(f"{path}: a campaign file is a TOML table")
+    if not data:
+        raise CampaignError(f"{path} is empty: add [[scenario]] tables (id = ..., runway = ...) or a [[sweep]] "
+                            "(docs/campaigns.md)")
     if not any(k in data for k in TOP_KEYS):
         # a single scenario file: the scenario's fields at top level
         data = {"scenario": [dict(data, id=data.get("id", Path(path).stem))]}
@@ -383,15 +384,21 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
             close = difflib.get_close_matches(str(values[key]), allowed, n=1)
             raise bad(key, f"is not allowed; {'did you mean ' + repr(close[0]) + '? ' if close else ''}"
                            f"use one of {', '.join(allowed)}")
-    ranges = {"speed": (0, 250, False), "duration": (0, 3600, False), "max_duration": (0, 3600, False),
-              "freq": (0, 1000, False), "tick_timeout": (0, 600, False), "pilot_kg": (0, 4000, True),
-              "low": (0, 4000, True), "high": (0, 4000, False)}
-    for key, (lo, hi, closed) in ranges.items():
-        v = values.get(key)
-        if v is None:
-            continue
-        if not ((lo <= v if closed else lo < v) and v <= hi):
-            raise bad(key, f"is out of range: give {'[' if closed else '('}{lo}, {hi}]")
+    from tools.scenario import LIMITS, check_run_fields, limit_error
+
+    by_field = {lim.field: name for name, lim in LIMITS.items()}
+    for key, name in by_field.items():
+        if values.get(key) is not None:
+            error = limit_error(name, values[key], style="campaign")
+            if error:
+                raise CampaignError(f"{where}: {error}")
+    if not partial:
+        run_values = {name: values.get(key) for key, name in by_field.items()}
+        run_values.update(mode=values.get("mode"), seed=values.get("seed"))
+        try:
+            check_run_fields(run_values, style="campaign")
+        except UserError as exc:
+            raise CampaignError(f"{where}: {exc}") from None
     if values.get("pilot_profile") is not None:
         pts = values["pilot_profile"]
         ok = pts and all(isinstance(p, list) and len(p) == 2 and all(isinstance(x, NUM) and not isinstance(x, bool)
@@ -434,8 +441,6 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
     if v["faults"] and v["mil"]:
         raise CampaignError(f"{where}: field 'faults' needs the nodes as separate processes (node faults, the "
                             "intruder, the fault report): set mil = false or leave out faults")
-    if v["mode"] == "ema-bench" and not v["high"] > v["low"]:
-        raise CampaignError(f"{where}: field 'high' = {v['high']} must be above 'low' = {v['low']} (kg)")
     _check_plant(v["plant"], v["runway"], where)
     _check_calibrations(v, where)
 
@@ -513,11 +518,11 @@ def _base_calibration(node: str, file: str | None = None) -> dict:
             raise CampaignError(f"field 'abs_calibration_file' = {file!r}: no such file (paths are relative to the "
                                 f"repository, e.g. \"calibration/abs-paper.toml\")")
         try:
-            return tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise CampaignError(f"field 'abs_calibration_file' = {file!r}: not valid TOML ({exc})") from None
+            return load_toml(path, f"field 'abs_calibration_file' = {file!r}")
+        except UserError as exc:
+            raise CampaignError(str(exc)) from None
     path = CALIBRATION_DIR / f"{node}.toml"
-    return tomllib.loads(path.read_text()) if path.exists() else {}
+    return load_toml(path) if path.exists() else {}
 
 
 def abs_calibration(values: Mapping) -> dict:

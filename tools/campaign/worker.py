@@ -74,7 +74,7 @@ def build_run_config(sc: Scenario, run_dir: Path) -> tuple[RunConfig, bool]:
         brake = bus.get("channel")
         from tools.cli.busopts import next_channel
 
-        actuator = bus.get("actuator_channel") or (next_channel(brake) if brake else None)
+        actuator = bus.get("actuator_channel") or (next_channel(brake, bus["interface"]) if brake else None)
         cfg.buses = {"brake": {"interface": bus["interface"], "channel": brake, "bitrate": bus.get("bitrate"),
                                "kwargs": dict(bus.get("kwargs", {}))},
                      "actuator": {"interface": bus["interface"], "channel": actuator, "bitrate": bus.get("bitrate"),
@@ -155,6 +155,9 @@ def _raise_interrupt(_signum, _frame):
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    from tools.lifecycle import die_with_parent
+
+    die_with_parent()                 # a campaign's worker never outlives the campaign runner
     task = json.loads(Path(argv[0]).read_text())
     signal.signal(signal.SIGTERM, _raise_interrupt)
     signal.signal(signal.SIGINT, _raise_interrupt)

@@ -1,9 +1,11 @@
 """Bus and run options shared by `run`, `ema-bench` and `node`, in python-can's CLI conventions."""
 from __future__ import annotations
 
+import os
 import re
 import sys
 import uuid
+from pathlib import Path
 
 from tools.canbus import LOCAL_INTERFACE, known_interface, python_can_config, valid_interfaces
 from tools.errors import UserError
@@ -16,9 +18,9 @@ def add_bus_args(parser) -> None:
     group = parser.add_argument_group("bus (python-can options; default: the project's loopback bus)")
     group.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan (default: python-can's "
                        "config file/CAN_INTERFACE if set, else the built-in default bus)")
-    group.add_argument("-c", "--channel", help="brake bus channel, e.g. vcan0")
+    group.add_argument("-c", "--channel", help="brake bus channel, e.g. vcan0 (default bus: brake)")
     group.add_argument("--actuator-channel", help="actuator bus channel (default: the brake channel's number + 1, "
-                       "e.g. vcan1)")
+                       "e.g. vcan1; on the default bus: actuator)")
     group.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (for hardware interfaces)")
     group.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
                        help="extra keyword arguments for can.Bus, e.g. socket=/tmp/bus.sock")
@@ -26,6 +28,9 @@ def add_bus_args(parser) -> None:
 
 def add_run_args(parser) -> None:
     parser.add_argument("--out", default="runs/latest", help="output folder (default runs/latest)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out may hold an earlier run: empty it first (otherwise that is an error)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--realtime", action="store_true", help="follow the monotonic clock instead of lockstep")
     parser.add_argument("--strict-realtime", action="store_true",
                         help=f"with --realtime: exit 1 when more than {REALTIME_MISS_LIMIT:.1%} of the ticks missed "
@@ -49,13 +54,24 @@ def parse_kwargs(items: list[str]) -> dict:
     return result
 
 
-def next_channel(channel: str) -> str:
+DEFAULT_CHANNELS = {"brake": "brake", "actuator": "actuator"}    # the default bus's channel of each bus
+
+
+def next_channel(channel: str, interface: str | None = None) -> str | None:
+    """The actuator bus's channel when only the brake bus's is given: the next number (vcan0 -> vcan1, can0 ->
+    can1); on the default bus `brake` -> `actuator`; otherwise None (the user must name it)."""
+    if interface == LOCAL_INTERFACE and channel == DEFAULT_CHANNELS["brake"]:
+        return DEFAULT_CHANNELS["actuator"]
     match = re.fullmatch(r"(.*?)(\d+)", channel)
-    return f"{match.group(1)}{int(match.group(2)) + 1}" if match else f"{channel}-act"
+    return f"{match.group(1)}{int(match.group(2)) + 1}" if match else None
 
 
 def resolve_buses(args) -> tuple[dict, bool]:
-    """Bus specs for both buses, and whether this run must start its own default-bus server."""
+    """Bus specs for both buses, and whether this run must start its own default-bus server.
+
+    The one naming rule: on the default bus the channels are `brake` and `actuator` (in bus.log too, and for
+    python-can tools: `-i abs_hil_local -c actuator --bus-kwargs socket=PATH`); on other interfaces -c names the
+    brake bus and the actuator bus is --actuator-channel, by default the next channel number (vcan0 -> vcan1)."""
     kwargs = parse_kwargs(args.bus_kwargs)
     if getattr(args, "mil", False):
         if args.interface not in (None, "virtual"):
@@ -73,18 +89,32 @@ def resolve_buses(args) -> tuple[dict, bool]:
     if interface is not None and not known_interface(interface):
         raise UserError(f"unknown CAN interface '{interface}': use one of {', '.join(sorted(valid_interfaces()))}, "
                         "or leave out -i for the default bus")
-    if interface is None or (interface == LOCAL_INTERFACE and "socket" not in kwargs):
-        if args.channel or args.actuator_channel:
-            raise UserError("-c/--channel needs -i/--interface: the default bus names its channels itself")
+    has_socket = "socket" in kwargs or bool(os.environ.get("ABS_HIL_BUS_SOCKET"))
+    if interface is None or (interface == LOCAL_INTERFACE and not has_socket):
+        if interface is None and (args.channel not in (None, "brake") or args.actuator_channel not in (None, "actuator")):
+            raise UserError(f"-c/--channel needs -i/--interface (e.g. -i socketcan -c vcan0): the run's own default "
+                            "bus names its channels brake and actuator")
+        if args.channel not in (None, "brake") or args.actuator_channel not in (None, "actuator"):
+            raise UserError("the run's own default bus names its channels brake and actuator: leave out -c and "
+                            "--actuator-channel, or start `abs-hil bus-server PATH` and add -i abs_hil_local "
+                            "--bus-kwargs socket=PATH to use other channel names")
         return local_buses(""), True
     if interface == "virtual":
         raise UserError("python-can's virtual interface connects buses inside one process only: use --mil, "
                         "or leave out -i for the default bus between processes")
-    brake = args.channel or (config_channel if not args.interface else None) or (
-        "vcan0" if interface == "socketcan" else None)
+    if interface == LOCAL_INTERFACE:
+        brake = args.channel or DEFAULT_CHANNELS["brake"]
+    else:
+        brake = args.channel or (config_channel if not args.interface else None) or (
+            "vcan0" if interface == "socketcan" else None)
     if brake is None:
         raise UserError(f"interface {interface} needs a channel: give -c/--channel")
-    actuator = args.actuator_channel or next_channel(brake)
+    actuator = args.actuator_channel or next_channel(brake, interface)
+    if actuator is None:
+        raise UserError(f"-c {brake}: give the actuator bus's channel with --actuator-channel (only a numbered "
+                        "channel such as vcan0 has an implied next one, vcan1)")
+    if actuator == brake:
+        raise UserError(f"the brake and actuator buses are both on channel {brake}: give two channels")
     buses = {
         "brake": {"interface": interface, "channel": brake, "bitrate": args.bitrate, "kwargs": kwargs},
         "actuator": {"interface": interface, "channel": actuator, "bitrate": args.bitrate, "kwargs": kwargs},
@@ -97,9 +127,17 @@ def execute(cfg: RunConfig, args) -> int:
         raise UserError("--strict-realtime checks a real-time run's deadlines: add --realtime")
     cfg.buses, start_server = resolve_buses(args)
     cfg.validate()
+    from tools.launcher import claim_out
+
+    claim_out(Path(cfg.out), getattr(args, "overwrite", False))
     from tools.runs import run
 
-    summary = run(cfg, start_server)
+    bar = run_progress(cfg, getattr(args, "quiet", False))
+    try:
+        summary = run(cfg, start_server, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
     print_summary(summary, cfg)
     if summary.get("interrupted"):
         return 130
@@ -113,6 +151,22 @@ def execute(cfg: RunConfig, args) -> int:
         if getattr(args, "strict_realtime", False):
             return 1
     return 0
+
+
+def run_progress(cfg: RunConfig, quiet: bool):
+    """The progress bar of one run (tools/progress.py), its total the duration or, until standstill, the
+    ideal stop time (within a few % of the real one)."""
+    from tools.progress import mode, sim_progress
+
+    if mode(quiet) is None:
+        return None
+    total = cfg.duration
+    if total is None:
+        from tools.launcher import ideal_stop
+
+        total = min(cfg.max_duration, ideal_stop(cfg)["ideal_stop_time_s"])
+    label = "run" if cfg.mode == "run" else f"ema-bench {cfg.ema_variant}"
+    return sim_progress(total, label, quiet)
 
 
 def realtime_held(summary: dict) -> bool:

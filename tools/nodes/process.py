@@ -33,6 +33,9 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    should_exit = lambda: stop["flag"]  # noqa: E731
+    if role == "plant" and os.environ.get(PROGRESS_ENV):
+        should_exit = _reporting(should_exit)
     out = Path(cfg.out)
     node = None
     link = None
@@ -47,12 +50,12 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             announce()
             loop_started = time.monotonic()
             if cfg.realtime:
-                jitter = engine.run_plant_realtime(node, link, lambda: stop["flag"], stats)
+                jitter = engine.run_plant_realtime(node, link, should_exit, stats)
                 stats["jitter"] = jitter.summary()
                 if os.environ.get("ABS_HIL_JITTER_DUMP"):
                     jitter.dump(os.environ["ABS_HIL_JITTER_DUMP"])
             else:
-                engine.run_plant_lockstep(node, link, cfg.tick_timeout_s, lambda: stop["flag"])
+                engine.run_plant_lockstep(node, link, cfg.tick_timeout_s, should_exit)
             stats["loop_wall_s"] = round(time.monotonic() - loop_started, 4)
         else:
             node = build.make_controller_node(role, cfg, db)
@@ -84,6 +87,28 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
     return stats
 
 
+PROGRESS_ENV = "ABS_HIL_PROGRESS_LINES"   # set by the launcher: the plant writes "t <ticks>" lines on stdout
+PROGRESS_EVERY = 100                       # ticks between two progress lines (0.1 s simulated)
+
+
+def _reporting(should_exit, every: int = PROGRESS_EVERY):
+    """`should_exit` (called once per tick by the plant's loops) that also writes the tick count to stdout
+    every `every` ticks, for the launcher's progress bar."""
+    count = 0
+
+    def check() -> bool:
+        nonlocal count
+        count += 1
+        if count % every == 0:
+            try:
+                os.write(1, b"t %d\n" % count)
+            except OSError:           # the launcher is gone: the stop signal follows
+                pass
+        return should_exit()
+
+    return check
+
+
 RESTART_EXIT = 75     # a planned "restart" fault: the fault runner starts the node again
 
 
@@ -113,6 +138,9 @@ def main(argv: list[str]) -> int:
         print("usage: python -m tools.nodes ROLE RUN_CONFIG.json", file=sys.stderr)
         return 2
     role, config_path = argv
+    from tools.lifecycle import die_with_parent
+
+    die_with_parent()                 # a node never outlives its launcher (SIGKILL, closed terminal)
     cfg = RunConfig.load(Path(config_path))
 
     def announce() -> None:

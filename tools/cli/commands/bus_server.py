@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import socket
+import stat
 from pathlib import Path
 
 from tools.errors import UserError
@@ -18,7 +19,10 @@ def run(args) -> int:
     from tools.busserver import serve
 
     path = Path(args.path)
-    if path.exists():
+    if path.is_symlink() or path.exists():
+        if path.is_symlink() or not stat.S_ISSOCK(path.lstat().st_mode):
+            raise UserError(f"{path} exists and is not a socket: pick another path (the bus server removes only "
+                            "a stale socket of its own)")
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             probe.connect(str(path))
@@ -31,8 +35,9 @@ def run(args) -> int:
     if not path.parent.is_dir():
         raise UserError(f"folder {path.parent} does not exist: pick a socket path in an existing folder")
     def announce() -> None:
-        print(f"default bus serving on {path} (Ctrl-C stops); nodes use -i abs_hil_local "
-              f"--bus-kwargs socket={path}", flush=True)
+        print(f"default bus serving on {path} (Ctrl-C stops), channels brake and actuator; nodes use "
+              f"-i abs_hil_local --bus-kwargs socket={path}, e.g. `abs-hil node abs -i abs_hil_local "
+              f"--bus-kwargs socket={path}` (start the plant last)", flush=True)
 
     try:
         serve(str(path), on_ready=announce)

@@ -28,7 +28,8 @@ def add_subparser(subparsers) -> None:
                         help="run on this Dask scheduler, one scenario per task (needs dask.distributed)")
     parser.add_argument("--only", nargs="+", metavar="ID", help="run only these scenario ids")
     parser.add_argument("--list", action="store_true", help="validate the file, list its scenarios and exit")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
 
@@ -52,9 +53,13 @@ def run(args) -> int:
         raise UserError("--out is missing: give the output folder, e.g. --out runs/campaign")
     if args.scheduler and not args.scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
         raise UserError(f"--scheduler {args.scheduler}: give a Dask scheduler address like tcp://127.0.0.1:8786")
-    summary = run_campaign(camp, args.out, workers=args.workers, resume=args.resume, scheduler=args.scheduler,
-                           progress=not args.no_progress, only=args.only,
-                           recompute=args.recompute)
+    from tools.progress import resume_hint, writable_folder
+
+    writable_folder(args.out)
+    with resume_hint(f"abs-hil campaign {args.file} --out {args.out} --resume", args.debug):
+        summary = run_campaign(camp, args.out, workers=args.workers, resume=args.resume, scheduler=args.scheduler,
+                               progress=not (args.no_progress or args.quiet), only=args.only,
+                               recompute=args.recompute)
     c = summary["counts"]
     print(f"campaign {summary['campaign']}: {summary['total']} scenarios, {c['pass']} pass, {c['fail']} fail, "
           f"{c['error']} error{' (interrupted: continue with --resume)' if summary['interrupted'] else ''}; "

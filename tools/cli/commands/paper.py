@@ -23,19 +23,24 @@ def add_subparser(subparsers) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="short runs (EMA 1.2 s, braking 1 s from 40 m/s): checks the tooling, not the paper")
     parser.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on a Dask scheduler")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (same as --quiet)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
     from tools.campaign.paper import run_paper
+    from tools.progress import require_module, resume_hint, writable_folder
 
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: give 1 or more")
+    require_module("matplotlib", "the paper's figures")
+    writable_folder(args.out)
     t0 = time.monotonic()
-    summary = run_paper(args.out, workers=args.workers, mil=args.mil, resume=args.resume, quick=args.quick,
-                        scheduler=args.scheduler, progress=not args.no_progress,
-                        recompute=args.recompute)
+    with resume_hint(f"abs-hil paper --out {args.out} --resume", args.debug):
+        summary = run_paper(args.out, workers=args.workers, mil=args.mil, resume=args.resume, quick=args.quick,
+                            scheduler=args.scheduler, progress=not (args.no_progress or args.quiet),
+                            recompute=args.recompute)
     c = summary["counts"]
     if summary["interrupted"]:
         print(f"paper: interrupted after {time.monotonic() - t0:.0f} s; continue with --resume")
@@ -45,4 +50,6 @@ def run(args) -> int:
     for name, res in summary.get("figures", {}).items():
         print(f"  {name}: {res}")
     print(f"  table: {args.out}/table.md; reports: {args.out}/report.md, report.html, junit.xml")
+    if c["error"]:
+        print(f"  rerun only the failed runs with: abs-hil paper --out {args.out} --resume")
     return summary["exit_code"]
