@@ -64,7 +64,8 @@ def test_eight_scenarios_on_two_workers_equal_one_by_one(tmp_path):
         assert r["metrics"]["frames_rejected"] == 0        # no cross-talk between the parallel buses
     # a braking run's metrics are there and sane
     dry = next(r for r in par["scenarios"] if r["id"] == "abs/runway=dry,abs=blf")["metrics"]
-    assert dry["lambda_max"] == 0.2 and dry["lambda_star"] == 0.161 and 0 < dry["max_slip"] < 0.2
+    assert dry["lambda_max"] == 0.2 and dry["lambda_star"] == 0.161 and 0 < dry["max_slip_above_10ms"] < 0.2
+    assert dry["max_slip"] == dry["max_slip_above_10ms"]       # the old name, kept for one release
     icy = next(r for r in par["scenarios"] if r["id"] == "abs/runway=icy,abs=pid")["metrics"]
     assert icy["lambda_max"] == 0.07 and icy["mu_star"] == pytest.approx(0.2068, abs=1e-3)
     ema = next(r for r in par["scenarios"] if r["id"] == "ema/ema=pid,signal=sine")["metrics"]
@@ -121,10 +122,10 @@ def test_failing_criterion_gives_nonzero_exit_and_junit_failure(tmp_path):
         duration = 0.5
         [[scenario]]
         id = "ok"
-        criteria = ["max_slip < lambda_max"]
+        criteria = ["max_slip_above_10ms < lambda_max"]
         [[scenario]]
         id = "too-strict"
-        criteria = ["max_slip < lambda_max / 100", "stop_distance_m < 10"]
+        criteria = ["max_slip_above_10ms < lambda_max / 100", "stop_distance_m < 10"]
     """)
     out = tmp_path / "out"
     assert main(["campaign", str(p), "--out", str(out), "--workers", "2", "--no-progress"]) == 1

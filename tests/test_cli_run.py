@@ -13,6 +13,7 @@ import can
 import pytest
 
 from tools.frames import TICK_MESSAGES, BusDatabase
+from tools.nodes.recorder import LOG_EPOCH_S
 
 REPO = Path(__file__).resolve().parents[1]
 DB = BusDatabase()
@@ -20,7 +21,8 @@ DURATION = 0.3
 TICKS = int(round(DURATION * 1000)) + 1            # ticks 0..300, the last one carries StopRequest
 PLANT_COLUMNS = ["t", "v_x", "omega", "slip", "mu", "n_b", "p_brake", "x"]
 SUMMARY_KEYS = ("transport", "time_mode", "sim_time_s", "wall_time_s", "stop_time_s", "stop_distance_m",
-                "max_slip", "deadline_misses", "frames_rejected", "nodes")
+                "max_slip", "max_slip_all_speeds", "max_slip_above_10ms", "max_slip_active", "deadline_misses",
+                "frames_rejected", "nodes")
 NODE_KEYS = ("name", "pid", "exit_code", "frames_tx", "frames_rx", "frames_rejected")
 
 pytestmark = pytest.mark.usefixtures("stub_controllers")
@@ -109,7 +111,8 @@ def test_summary_of_a_multi_process_run(run_a):
     assert s["transport"] == "abs_hil_local" and s["time_mode"] == "lockstep"
     assert s["sim_time_s"] == pytest.approx(DURATION) and s["wall_time_s"] > 0
     assert s["deadline_misses"] == 0 and s["frames_rejected"] == 0 and not s.get("failure")
-    assert 0.0 <= s["max_slip"] <= 1.0
+    assert 0.0 <= s["max_slip_all_speeds"] <= 1.0
+    assert s["max_slip"] == s["max_slip_all_speeds"]         # the old name, kept for one release
     nodes = {n["name"]: n for n in s["nodes"]}
     assert set(nodes) == {"plant", "abs", "ema"}
     for n in nodes.values():
@@ -140,7 +143,7 @@ def test_frame_counts_in_summary_add_up_with_the_bus_log(run_a):
              "ema": [m for m in log if m.arbitration_id not in own["ema"]]}
     for node in ("abs", "ema"):
         # every frame on its buses but the last tick's replies (it may exit before they arrive)
-        last_replies = [m for m in heard[node] if m.timestamp > DURATION]
+        last_replies = [m for m in heard[node] if m.timestamp - LOG_EPOCH_S > DURATION]
         assert len(heard[node]) - len(last_replies) <= nodes[node]["frames_rx"] <= len(heard[node]), node
 
 
@@ -180,9 +183,11 @@ def test_bus_log_is_in_simulated_time(run_mil):
     ticks = [m for m in log if m.arbitration_id == DB[TICK_MESSAGES["brake"]].frame_id]
     assert [int.from_bytes(m.data[:4], "little") for m in ticks] == list(range(TICKS))
     assert [m.data[4] & 1 for m in ticks] == [0] * (TICKS - 1) + [1]          # stop on the last tick only
+    assert log[0].timestamp == LOG_EPOCH_S              # a fixed, non-zero epoch (can-utils take 0 for unset)
     for m in log:
-        k = round(m.timestamp * 1000 - (0 if m.arbitration_id in plant_ids else 0.5))
-        assert m.timestamp == pytest.approx(k / 1000 + (0 if m.arbitration_id in plant_ids else 0.0005), abs=1e-9)
+        t = m.timestamp - LOG_EPOCH_S
+        k = round(t * 1000 - (0 if m.arbitration_id in plant_ids else 0.5))
+        assert t == pytest.approx(k / 1000 + (0 if m.arbitration_id in plant_ids else 0.0005), abs=1e-6)
         assert m.is_rx == (m.arbitration_id not in plant_ids)               # T: the plant's own, R: replies
     assert [m.timestamp for m in log] == sorted(m.timestamp for m in log)
 
@@ -214,7 +219,8 @@ def _same_frames(log_path: Path, other: Path) -> None:
     for x, y in zip(a, b):
         assert (x.arbitration_id, bytes(x.data), x.dlc, x.is_extended_id, x.is_rx) == \
                (y.arbitration_id, bytes(y.data), y.dlc, y.is_extended_id, y.is_rx)
-        assert y.timestamp == pytest.approx(x.timestamp, abs=1e-5)
+        # relative to the first frame: python-can's ASC reader gives times from the file's start
+        assert y.timestamp - b[0].timestamp == pytest.approx(x.timestamp - a[0].timestamp, abs=1e-5)
 
 
 def test_asc_and_blf_logs_hold_the_same_frames(run_mil, run_mil_other_log):

@@ -172,12 +172,12 @@ def test_campaign_metrics_carry_the_fault_report(tmp_path):
     assert "latency ms" not in report.markdown(summary)                  # other campaigns: table unchanged
 
 
-def test_run_refuses_faults_in_mil_in_one_line(tmp_path, capsys):
+def test_run_refuses_node_faults_in_mil_in_one_line(tmp_path, capsys):
     from tools.cli import main
 
     faults = tmp_path / "f.toml"
-    faults.write_text('[[faults]]\ntype = "drop"\nmessage = "WHEEL_SPEED"\n')
+    faults.write_text('[[faults]]\ntype = "kill"\nnode = "abs"\nstart = 0.5\n')
     for cmd in ("run", "fault-run"):
         assert main([cmd, "--mil", "--faults", str(faults), "--out", str(tmp_path / "out")]) == 2
         err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and "--faults needs the nodes as separate processes" in err, err
+        assert len(err.splitlines()) == 1 and "need the nodes as separate processes" in err, err

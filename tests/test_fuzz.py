@@ -46,11 +46,25 @@ def test_validators_never_crash_and_count_every_rejection(batch, tick):
 
 
 @pytest.mark.hil
-def test_short_fuzz_against_running_nodes(tmp_path):
+def test_short_fuzz_is_reproducible(tmp_path):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import fuzz_bus
 
     r = fuzz_bus.fuzz_run(tmp_path / "fuzz", frames=4000, seed=2, per_tick=20)
+    assert r["injected"] >= 4000
+    assert r["crashes"] == 0 and r["out_of_range_commands"] == 0, r
+    assert r["all_rejections_counted"] and r["frames_lost"] == 0, r
+    r2 = fuzz_bus.fuzz_run(tmp_path / "again", frames=4000, seed=2, per_tick=20)
+    assert {k: v for k, v in r2.items() if k != "wall_s"} == {k: v for k, v in r.items() if k != "wall_s"}
+    assert (tmp_path / "again" / "bus.log").read_bytes() == (tmp_path / "fuzz" / "bus.log").read_bytes()
+
+
+@pytest.mark.hil
+def test_short_fuzz_against_node_processes(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import fuzz_bus
+
+    r = fuzz_bus.fuzz_run(tmp_path / "fuzz", frames=4000, seed=2, per_tick=20, processes=True)
     assert r["injected"] >= 4000
     assert r["crashes"] == 0 and r["out_of_range_commands"] == 0, r
     assert r["all_rejections_counted"] and r["frames_lost"] == 0, r

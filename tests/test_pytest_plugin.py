@@ -9,7 +9,8 @@ pytestmark = pytest.mark.hil
 TESTS = '''
 def test_icy_ok(hil):
     r = hil.run(runway="icy", speed=40.0, duration=0.5)
-    assert r.max_slip < 0.07
+    assert r.max_slip_above_10ms < 0.07
+    assert r.max_slip == r.max_slip_above_10ms          # the old name, kept for one release
     assert r.lambda_max == 0.07 and r.dir.exists() and (r.dir / "bus.log").exists()
 
 def test_icy_too_strict(hil):

@@ -74,7 +74,7 @@ def _run(cfg, inproc, probe):
     from tools.nodes import engine
 
     cfg.buses = inprocess_buses()
-    cfg.validate()
+    cfg.validate(bench_window=False)
     plant, controllers = build_nodes(cfg, BusDatabase.shared(), inproc)
     engine.run_inprocess(plant, controllers, probe=lambda tick: probe(tick, plant, controllers))
     plant.close()

@@ -66,6 +66,13 @@ def run_with_faults(cfg: RunConfig, start_server: bool, progress=None) -> dict:
     summary, exit_codes = launch(cfg, start_server, extra_roles=list(cfg.fault_nodes), node_class=FaultNodeProcess,
                                  watch=lambda nodes, cfg_path: _watch(cfg, nodes, cfg_path, out, events),
                                  progress=progress)
+    return add_fault_report(cfg, summary, exit_codes, events)
+
+
+def add_fault_report(cfg: RunConfig, summary: dict, exit_codes: dict, events: list[str]) -> dict:
+    """The fault nodes' rows, the events and the fault report added to a finished run's summary (processes or
+    MIL), rewritten to summary.json."""
+    out = Path(cfg.out)
     for role in cfg.fault_nodes:
         path = out / f"node-{role}.json"
         st = json.loads(path.read_text()) if path.exists() else {"name": role}

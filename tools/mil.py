@@ -22,7 +22,8 @@ def inprocess_buses() -> dict:
 
 def build_nodes(cfg: RunConfig, db: BusDatabase, inproc: build.InProcess | None = None):
     """The plant and the controller nodes of `cfg`, for one process."""
-    controllers = [build.make_controller_node(role, cfg, db, inproc) for role in cfg.controller_roles]
+    roles = list(cfg.controller_roles) + list(cfg.fault_nodes)      # the intruder: one more node on the router
+    controllers = [build.make_controller_node(role, cfg, db, inproc) for role in roles]
     plant = build.make_plant_node(cfg, db, {b: b for b in BUSES}, inproc)
     return plant, controllers
 
@@ -43,7 +44,19 @@ def _ticking(progress, every: int = 100):
     return check
 
 
+def check_mil_faults(cfg: RunConfig) -> None:
+    """MIL takes every fault but those of node processes (kill, stop, restart)."""
+    from tools.errors import UserError
+    from tools.faults import NODE_TYPES
+
+    node_faults = sorted({f.get("type") for f in cfg.faults if isinstance(f, dict) and f.get("type") in NODE_TYPES})
+    if node_faults:
+        raise UserError(f"faults of type {', '.join(node_faults)} need the nodes as separate processes: leave out "
+                        "--mil (mil = false in a campaign)")
+
+
 def run_mil(cfg: RunConfig, progress=None) -> dict:
+    check_mil_faults(cfg)
     out = prepare_out(Path(cfg.out))
     preflight(cfg)
     cfg.save(out / "run_config.json")
@@ -58,7 +71,8 @@ def run_mil(cfg: RunConfig, progress=None) -> dict:
         if virtual:
             from tools.canbus import open_link
 
-            controllers = [build.make_controller_node(role, cfg, db) for role in cfg.controller_roles]
+            controllers = [build.make_controller_node(role, cfg, db)
+                           for role in list(cfg.controller_roles) + list(cfg.fault_nodes)]
             pairs = [(node, open_link({b: cfg.bus_spec(b) for b in node.buses})) for node in controllers]
             plant_link = open_link({b: cfg.bus_spec(b) for b in BUSES})
             links = [link for _, link in pairs] + [plant_link]
@@ -84,4 +98,9 @@ def run_mil(cfg: RunConfig, progress=None) -> dict:
             link.close()
     wall = time.monotonic() - started
     codes = {"plant": 0, **{node.name: 0 for node in controllers}}
-    return finish_run(cfg, out, wall, "mil", codes, None, False)
+    summary = finish_run(cfg, out, wall, "mil", codes, None, False)
+    if cfg.faults:
+        from tools.faultrun import add_fault_report
+
+        summary = add_fault_report(cfg, summary, codes, [])
+    return summary

@@ -1,7 +1,8 @@
 """Progress of long commands on stderr (tqdm): simulated time, real-time factor and ETA of a run; scenarios
 done, running and failed of a campaign. On only when stderr is a terminal and --quiet is not given;
-ABS_HIL_PROGRESS=plain writes a plain line every few seconds instead (what `abs-hil vm` asks of the command in
-the VM, whose output is a file), ABS_HIL_PROGRESS=0 turns it off everywhere."""
+ABS_HIL_PROGRESS=plain writes a plain line every few seconds instead, ABS_HIL_PROGRESS=file:PATH keeps the
+latest such line in PATH (what `abs-hil vm` asks of the command in the VM, and shows on the host),
+ABS_HIL_PROGRESS=0 turns it off everywhere."""
 from __future__ import annotations
 
 import os
@@ -19,9 +20,24 @@ def mode(quiet: bool = False, stream=None) -> str | None:
     setting = os.environ.get(ENV, "")
     if quiet or setting == "0":
         return None
-    if setting == "plain":
+    if setting == "plain" or setting.startswith("file:"):
         return "plain"
     return "bar" if hasattr(stream, "isatty") and stream.isatty() else None
+
+
+def plain_line(text: str) -> None:
+    """A plain progress line: on stderr, or (ABS_HIL_PROGRESS=file:PATH) as the whole content of PATH."""
+    setting = os.environ.get(ENV, "")
+    if setting.startswith("file:"):
+        path = setting[5:]
+        try:
+            with open(path + ".tmp", "w") as f:
+                f.write(text + "\n")
+            os.replace(path + ".tmp", path)
+        except OSError:
+            pass
+        return
+    print(text, file=sys.stderr, flush=True)
 
 
 def _bar(**kwargs):
@@ -66,8 +82,8 @@ class SimProgress:
                 self._last_plain = time.monotonic()
                 rtf = self.rtf()
                 eta = (self.total - self.sim) / rtf if rtf > 0 else float("nan")
-                print(f"{self.label}: {self.sim:.1f}/{self.total:.1f} s simulated, {rtf:.3f}x real time, "
-                      f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
+                plain_line(f"{self.label}: {self.sim:.1f}/{self.total:.1f} s simulated, {rtf:.3f}x real time, "
+                           f"ETA {eta:.0f} s")
 
     def close(self) -> None:
         if self._bar is not None:
@@ -112,8 +128,8 @@ class CampaignProgress:
             if self._bar is not None:
                 self._bar.update(1)
             elif self.how == "plain":
-                print(f"{self.done}/{self.total} {self._postfix()}, {time.monotonic() - self.t0:.0f} s: "
-                      f"{block['status']} {block['id']}", file=sys.stderr, flush=True)
+                plain_line(f"{self.done}/{self.total} {self._postfix()}, {time.monotonic() - self.t0:.0f} s: "
+                           f"{block['status']} {block['id']}")
         self.tick(force=True)
 
     def tick(self, force: bool = False) -> None:
@@ -123,6 +139,30 @@ class CampaignProgress:
         self._last = now
         self._bar.set_postfix_str(self._postfix(), refresh=False)
         self._bar.refresh()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+class VmProgress:
+    """`abs-hil vm`: booting or running, the elapsed time, and the command's own latest progress line."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.how = mode(quiet)
+        self._bar = _bar(total=None, desc="vm", bar_format="{desc}: {postfix} [{elapsed}]") \
+            if self.how == "bar" else None
+        self._last_plain = 0.0
+
+    def __call__(self, phase: str, elapsed: float, line: str) -> None:
+        text = phase + (f": {line}" if line else "")
+        if self._bar is not None:
+            self._bar.set_postfix_str(text, refresh=False)
+            self._bar.refresh()
+        elif self.how == "plain" and time.monotonic() - self._last_plain >= PLAIN_EVERY_S:
+            self._last_plain = time.monotonic()
+            plain_line(f"vm: {text} [{elapsed:.0f} s]")
 
     def close(self) -> None:
         if self._bar is not None:

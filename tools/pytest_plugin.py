@@ -2,7 +2,7 @@
 
     def test_icy(hil):
         r = hil.run(runway="icy", speed=40, duration=3)
-        assert r.max_slip < 0.07
+        assert r.max_slip_above_10ms < 0.07
 
 ``hil.run(**fields)`` takes the fields of a campaign scenario (docs/campaigns.md: runway, speed, duration,
 abs, ema, pilot_kg, mode, signal, plant={...}, abs_calibration={...}, criteria=[...], mil, ...), validates
@@ -39,7 +39,7 @@ class HilRunError(AssertionError):
 
 
 class HilRun:
-    """One finished run: metrics as attributes (``r.max_slip``), ``r.dir`` its folder, ``r.status``
+    """One finished run: metrics as attributes (``r.max_slip_above_10ms``), ``r.dir`` its folder, ``r.status``
     ('pass'/'fail' by its criteria), ``r.criteria``, ``r.summary`` (summary.json)."""
 
     def __init__(self, block: dict, run_dir: Path):
@@ -114,7 +114,7 @@ def _test_folder(item) -> str:
 
 @pytest.fixture
 def hil(request) -> Hil:
-    """Run HIL scenarios from a test: ``r = hil.run(runway="icy"); assert r.max_slip < 0.07``."""
+    """Run HIL scenarios from a test: ``r = hil.run(runway="icy"); assert r.max_slip_above_10ms < 0.07``."""
     config = request.config
     root = Path(config.getoption("--hil-out") or Path(config.rootpath) / ".hil-runs")
     base = root / _test_folder(request.node)

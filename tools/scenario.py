@@ -84,9 +84,10 @@ def bench_max_freq() -> float:
     return 1.0 / (SAMPLES_PER_PERIOD * cycle_s)
 
 
-def check_run_fields(values: dict, style: str = "cli") -> None:
+def check_run_fields(values: dict, style: str = "cli", bench_window: bool = True) -> None:
     """Raise UserError (one line) for the first run option out of its limits; `values` has RunConfig field names
-    (missing ones are not checked)."""
+    (missing ones are not checked). `bench_window`: an EMA bench must be long enough for its metrics (the
+    in-process benches of tests, which choose their own settle time, leave it out)."""
     for name in LIMITS:
         if name in values and values[name] is not None:
             error = limit_error(name, values[name], style)
@@ -110,7 +111,7 @@ def check_run_fields(values: dict, style: str = "cli") -> None:
         if low is not None and high is not None and not high > low:
             raise UserError(f"{label('high')} must be above {label('low').replace('field ', '')} (kg)")
         duration = values.get("duration")
-        if duration is not None and duration < bench_min_duration(freq) - 1e-9:
+        if bench_window and duration is not None and duration < bench_min_duration(freq) - 1e-9:
             need = bench_min_duration(freq)
             raise UserError(f"{label('duration')} s is too short "
                             f"for the bench's metrics (they start after the settle time and need one period of "
@@ -149,6 +150,8 @@ class RunConfig:
     secoc_keys: str | None = None       # SecOC key file (default: keys/secoc_test_keys.toml, TEST keys)
     e2e: dict | None = field(default_factory=lambda: {"window": 10, "max_errors": 2, "recovery": 3})
     actuator: str = "ema"               # "ema": the EMA node drives the motor; "ideal": EMA bypassed (in-process)
+    abs_law: str | None = None          # FILE.py:CLASS, a control law of the user's in place of the ABS firmware
+    ema_law: str | None = None          # the same for the EMA
 
     def bus_spec(self, name: str) -> BusSpec:
         return BusSpec(**self.buses[name])
@@ -164,14 +167,14 @@ class RunConfig:
     def controller_nodes(self) -> tuple[str, ...]:
         return tuple(r.upper() for r in self.controller_roles)
 
-    def validate(self) -> None:
+    def validate(self, bench_window: bool = True) -> None:
         if self.abs_variant not in ABS_VARIANTS:
             raise UserError(f"unknown ABS controller '{self.abs_variant}': use one of {', '.join(ABS_VARIANTS)}")
         if self.ema_variant not in EMA_VARIANTS:
             raise UserError(f"unknown EMA controller '{self.ema_variant}': use one of {', '.join(EMA_VARIANTS)}")
         if self.signal not in SIGNALS:
             raise UserError(f"unknown signal '{self.signal}': use one of {', '.join(SIGNALS)}")
-        check_run_fields(asdict(self))
+        check_run_fields(asdict(self), bench_window=bench_window)
         if self.pilot_profile is not None:
             points = self.pilot_profile
             if not points or not all(isinstance(p, (list, tuple)) and len(p) == 2 for p in points):

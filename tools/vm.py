@@ -172,13 +172,16 @@ def run_in_vm(
     cwd: str | os.PathLike | None = None,
     memory: str = DEFAULT_MEMORY,
     cpus: int = DEFAULT_CPUS,
+    progress=None,
 ) -> VmResult:
     """Boot the VM, bring vcan0/vcan1 up, run ``command`` (a shell string, or argv) in ``cwd``.
 
     ``rwdir`` (default ``./.vm``) is the only folder the command can write to; it is created if
     needed. The command's exit code and output are returned and kept in ``<rwdir>/.abs-hil-vm/``
     (``rc``, ``output.txt``; ``console.log`` has vng's own output, ``command.sh`` the guest script).
-    Raises UserError when something is missing, the VM does not come up, or it times out.
+    Raises UserError when something is missing, the VM does not come up, or it times out. ``progress(phase,
+    elapsed_s, line)``, if given, is called about once a second (phase "booting" or "running"; line: the
+    command's latest progress line, tools/progress.py). SIGTERM and SIGHUP end the VM (qemu) as Ctrl-C does.
     """
     if not isinstance(command, str):
         command = shlex.join(list(command))
@@ -197,10 +200,11 @@ def run_in_vm(
         rw.mkdir(parents=True, exist_ok=True)
         state = rw / STATE_DIRNAME
         state.mkdir(exist_ok=True)
-        for name in ("rc", "rc.tmp", "booted", "output.txt"):
+        for name in ("rc", "rc.tmp", "booted", "output.txt", "progress.txt"):
             (state / name).unlink(missing_ok=True)
         script = state / "command.sh"
-        script.write_text(_guest_script(command, state=state, cwd=cwd_path, env=env))
+        guest_env = {"ABS_HIL_PROGRESS": f"file:{state / 'progress.txt'}", **env}
+        script.write_text(_guest_script(command, state=state, cwd=cwd_path, env=guest_env))
     except OSError as exc:
         raise UserError(f"cannot use {rw} as the VM's writable folder ({exc.strerror}); pass a writable --rwdir") from exc
 
@@ -217,15 +221,28 @@ def run_in_vm(
     with open(console_path, "wb") as console:
         proc = subprocess.Popen(argv, cwd=cwd_path, stdin=subprocess.DEVNULL, stdout=console,
                                 stderr=subprocess.STDOUT, start_new_session=True)
+        previous = _stop_on_signals()
         try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            _kill_group(proc)
-            raise UserError(f"the VM did not finish within {timeout:g} s (see {console_path}); "
-                            "raise --timeout or shorten the command") from None
+            while True:
+                try:
+                    proc.wait(timeout=1.0)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
+                elapsed = time.time() - started
+                if elapsed > timeout:
+                    _kill_group(proc)
+                    raise UserError(f"the VM did not finish within {timeout:g} s (see {console_path}); "
+                                    "raise --timeout or shorten the command")
+                if progress is not None:
+                    booted = (state / "booted").exists()
+                    progress("running" if booted else "booting", elapsed, _last_line(state / "progress.txt"))
         except BaseException:
             _kill_group(proc)
             raise
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     wall = time.time() - started
 
     rc_file = state / "rc"
@@ -245,6 +262,27 @@ def run_in_vm(
     except (OSError, ValueError):
         pass
     return VmResult(returncode=returncode, output=output, rwdir=rw, boot_seconds=boot, wall_seconds=wall, kernel=kver)
+
+
+def _stop_on_signals() -> dict:
+    """SIGTERM (what `timeout` sends) and SIGHUP (a closed terminal) raise KeyboardInterrupt while the VM runs, so
+    that the VM is ended (qemu would go on at full CPU otherwise). Only from the main thread."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def _raise(_signum, _frame):
+        raise KeyboardInterrupt
+
+    return {sig: signal.signal(sig, _raise) for sig in (signal.SIGTERM, signal.SIGHUP)}
+
+
+def _last_line(path: Path) -> str:
+    try:
+        return path.read_text(errors="replace").strip().splitlines()[-1][:200]
+    except (OSError, IndexError):
+        return ""
 
 
 def _precompile(root: Path) -> None:

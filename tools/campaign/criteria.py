@@ -30,12 +30,12 @@ class MissingMetric(Exception):
 
 def parse(expr: str) -> ast.Expression:
     if not isinstance(expr, str) or not expr.strip():
-        raise CriterionError("a criterion must be a non-empty string, e.g. \"max_slip < lambda_max\"")
+        raise CriterionError("a criterion must be a non-empty string, e.g. \"max_slip_above_10ms < lambda_max\"")
     try:
         tree = ast.parse(expr.strip(), mode="eval")
     except SyntaxError as exc:
         raise CriterionError(f"criterion {expr!r} is not a valid expression ({exc.msg}); "
-                             "write e.g. \"max_slip < lambda_max and stop_distance_m < 1500\"") from None
+                             "write e.g. \"max_slip_above_10ms < lambda_max and stop_distance_m < 1500\"") from None
     for node in ast.walk(tree):
         if isinstance(node, (ast.Expression, ast.Name, ast.Load, ast.BoolOp, ast.And, ast.Or, ast.Compare,
                              ast.BinOp, ast.UnaryOp)) or type(node) in _BIN or type(node) in _CMP \

@@ -27,7 +27,10 @@ METRICS: dict[str, tuple[str, str]] = {
     "stop_distance_m": ("m", "distance rolled until then"),
     "ideal_stop_distance_m": ("m", "plant_sim.ideal.ideal_stop: mu held at mu* whenever the wheels carry load"),
     "distance_vs_ideal": ("-", "stop_distance_m / ideal_stop_distance_m - 1"),
-    "max_slip": ("-", "maximum slip while v > 10 m/s (both wheels)"),
+    "max_slip_above_10ms": ("-", "maximum slip while v > 10 m/s (both wheels): the paper's braking range"),
+    "max_slip": ("-", "the same as max_slip_above_10ms (old name, kept for one release: use max_slip_above_10ms)"),
+    "max_slip_all_speeds": ("-", "maximum slip at any speed above 0.5 m/s: 1.0 in every full stop (the wheels lock "
+                                 "below the ABS's cut-out by design)"),
     "max_slip_active": ("-", "maximum slip while v > v_cutout (the ABS's low-speed cut-out, 4 m/s): all of the ABS's range"),
     "time_above_lambda_max_active_s": ("s", "time with slip >= lambda_max while v > v_cutout"),
     "slip_rms_error": ("-", "RMS of slip - lambda_star while braking"),
@@ -80,6 +83,7 @@ CONSTANTS: dict[str, str] = {
     "v_cutout": "the ABS calibration's low-speed cut-out (logic.v_cutout_mps), m/s",
 }
 RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
+            "max_slip_above_10ms", "max_slip_all_speeds",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
             "mu_utilisation", "airborne_max_pressure_kg"}
 
@@ -117,7 +121,8 @@ def _nan_to_none(d: dict) -> dict:
 
 
 # campaign name -> key of the run's metrics block (summary.json "metrics", computed during the run)
-_RUN_METRICS = {"max_slip": "max_slip_above_10ms", "max_slip_active": "max_slip_active",
+_RUN_METRICS = {"max_slip_above_10ms": "max_slip_above_10ms", "max_slip": "max_slip_above_10ms",
+                "max_slip_all_speeds": "max_slip_all_speeds", "max_slip_active": "max_slip_active",
                 "time_above_lambda_max_s": "time_above_lambda_max_s",
                 "time_above_lambda_max_active_s": "time_above_lambda_max_active_s", "slip_rms_error": "slip_rms_error",
                 "mu_utilisation": "mu_utilisation", "pressure_rms_error_kg": "pressure_rms_error_kg",

@@ -48,7 +48,7 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
             s = {"id": f"{fig}/{label}", "mode": "run", "runway": runway, "abs": variant, "ema": "pftsmc-fuzzy",
                  "max_duration": 120.0, **abs_extra}
             if variant == "blf":
-                s["criteria"] = ["max_slip < lambda_max"]
+                s["criteria"] = ["max_slip_above_10ms < lambda_max"]
             sc.append(s)
     return {"campaign": {"name": "paper" + ("-quick" if quick else ""),
                          "description": "Paper section 4: Figs 8-11 (EMA bench and HIL braking runs)"},
@@ -275,14 +275,14 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
                  f"{'yes' if lam_max == pv['lambda_max'] else '**no**'} |",
                  f"| μ* (runway model) | {_f(g(pid, 'mu_star'))} | {_f(g(pro, 'mu_star'))} | {pv['mu_star']} | "
                  f"{'yes' if g(pro, 'mu_star') is not None and abs(g(pro, 'mu_star') - pv['mu_star']) < 5e-4 else '**no**'} |"]
-        mx = g(pro, "max_slip")
-        rows.append(f"| max slip (v > 10 m/s) | {_f(g(pid, 'max_slip'))} | {_f(mx)} | proposed: λ < λmax | "
+        mx = g(pro, "max_slip_above_10ms")
+        rows.append(f"| max slip (v > 10 m/s) | {_f(g(pid, 'max_slip_above_10ms'))} | {_f(mx)} | proposed: λ < λmax | "
                     f"{'n/a' if mx is None or lam_max is None else ('yes' if mx < lam_max else '**no**')} |")
         ma = g(pro, "max_slip_active")
         rows.append(f"| max slip (v > ABS cut-out {_f(g(pro, 'v_cutout'))} m/s) | {_f(g(pid, 'max_slip_active'))} | {_f(ma)} | "
                     f"proposed: λ < λmax | {'n/a' if ma is None or lam_max is None else ('yes' if ma < lam_max else '**no**')} |")
         if runway == "icy":
-            mp = g(pid, "max_slip")
+            mp = g(pid, "max_slip_above_10ms")
             rows.append(f"| PID exceeds λmax? | {_f(mp)} | | PID cannot restrict the slip | "
                         f"{'n/a' if mp is None or lam_max is None else ('yes' if mp >= lam_max else '**no**')} |")
         for k, label, claim, better in (

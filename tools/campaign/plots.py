@@ -64,7 +64,7 @@ def overview_figure(summary: dict):
         return None
     ids = [s["id"] for s in sc]
     panels = []
-    for key, label in (("max_slip", "max slip"), ("stop_distance_m", "stop distance, m"),
+    for key, label in (("max_slip_above_10ms", "max slip above 10 m/s"), ("stop_distance_m", "stop distance, m"),
                        ("pressure_rms_error_kg", "pressure RMS error, kg")):
         vals = [s["metrics"].get(key) for s in sc]
         if any(v is not None for v in vals):
@@ -76,7 +76,7 @@ def overview_figure(summary: dict):
     for ax, (key, label, vals) in zip(axes[0], panels):
         y = range(len(ids))
         ax.barh(list(y), vals, color=colours)
-        if key == "max_slip":
+        if key == "max_slip_above_10ms":
             lm = [s["metrics"].get("lambda_max") for s in sc]
             ax.scatter([v if v is not None else float("nan") for v in lm], list(y), marker="|", color="k",
                        s=80, label="λmax")

@@ -13,7 +13,7 @@ from tools.campaign.spec import Campaign
 from tools.campaign.worker import SCENARIO_DIR, write_atomic
 
 TABLE_METRICS = [
-    ("stop_distance_m", "stop m", "{:.1f}"), ("stop_time_s", "stop s", "{:.2f}"), ("max_slip", "max slip", "{:.4f}"),
+    ("stop_distance_m", "stop m", "{:.1f}"), ("stop_time_s", "stop s", "{:.2f}"), ("max_slip_above_10ms", "max slip > 10 m/s", "{:.4f}"),
     ("lambda_max", "λmax", "{:.3f}"), ("time_above_lambda_max_s", "t>λmax s", "{:.3f}"),
     ("mu_utilisation", "μ/μ*", "{:.3f}"), ("pressure_rms_error_kg", "p RMS kg", "{:.2f}"),
     ("phase_lag_ms", "lag ms", "{:.1f}"), ("chattering_p_kg", "chatter kg", "{:.4f}"),

@@ -62,7 +62,7 @@ FIELDS: dict[str, tuple[tuple, str]] = {
                                      "(default calibration/abs.toml; calibration/abs-paper.toml: the paper's laws)"),
     "ema_calibration": ((dict,), "overrides of calibration/ema.toml (nested tables); base = \"paper\" starts "
                                  "from calibration/ema-paper.toml (the paper's gains) instead"),
-    "criteria": ((list,), "a list of expressions over metrics, e.g. [\"max_slip < lambda_max\"]"),
+    "criteria": ((list,), "a list of expressions over metrics, e.g. [\"max_slip_above_10ms < lambda_max\"]"),
     "seed": ((int,), "an integer seed (Monte-Carlo dispersions; the plant's noise when the runtime takes it)"),
     "seeds": ((list,), "a list of integer seeds: the scenario once per seed"),
     "faults": ((list,), "a list of fault tables (tools/faults.py, docs/failsafe.md), e.g. "
@@ -438,9 +438,11 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
             _check_plant(values["plant"], values.get("runway", "dry"), where)
         return
     v = values
-    if v["faults"] and v["mil"]:
-        raise CampaignError(f"{where}: field 'faults' needs the nodes as separate processes (node faults, the "
-                            "intruder, the fault report): set mil = false or leave out faults")
+    node_faults = sorted({f.get("type") for f in v["faults"] if isinstance(f, Mapping) and f.get("type") in
+                          ("kill", "stop", "restart")})
+    if node_faults and v["mil"]:
+        raise CampaignError(f"{where}: field 'faults': faults of type {', '.join(node_faults)} need the nodes as "
+                            "separate processes: set mil = false")
     _check_plant(v["plant"], v["runway"], where)
     _check_calibrations(v, where)
 

@@ -11,7 +11,8 @@ from tools.canbus import LOCAL_INTERFACE, known_interface, python_can_config, va
 from tools.errors import UserError
 from tools.scenario import RunConfig, local_buses
 
-REALTIME_MISS_LIMIT = 0.001      # a real-time run with more missed deadlines than this fraction of its ticks
+REALTIME_MISS_LIMIT = 0.001
+DEFAULT_OUT = "runs/latest"      # a real-time run with more missed deadlines than this fraction of its ticks
 
 
 def add_bus_args(parser) -> None:
@@ -27,7 +28,7 @@ def add_bus_args(parser) -> None:
 
 
 def add_run_args(parser) -> None:
-    parser.add_argument("--out", default="runs/latest", help="output folder (default runs/latest)")
+    parser.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}, replaced by every run)")
     parser.add_argument("--overwrite", action="store_true",
                         help="--out may hold an earlier run: empty it first (otherwise that is an error)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -42,6 +43,10 @@ def add_run_args(parser) -> None:
     parser.add_argument("--tick-timeout", type=float, default=2.0,
                         help="lockstep: seconds to wait for the nodes' answers before a missed deadline")
     add_bus_args(parser)
+
+
+def out_folder(args) -> str:
+    return args.out or DEFAULT_OUT
 
 
 def parse_kwargs(items: list[str]) -> dict:
@@ -129,7 +134,7 @@ def execute(cfg: RunConfig, args) -> int:
     cfg.validate()
     from tools.launcher import claim_out
 
-    claim_out(Path(cfg.out), getattr(args, "overwrite", False))
+    claim_out(Path(cfg.out), getattr(args, "overwrite", False) or getattr(args, "out", None) is None)
     from tools.runs import run
 
     bar = run_progress(cfg, getattr(args, "quiet", False))
@@ -175,6 +180,10 @@ def realtime_held(summary: dict) -> bool:
     return summary.get("time_mode") != "realtime" or fraction is None or fraction <= REALTIME_MISS_LIMIT
 
 
+def _slip(value) -> str:
+    return "n/a" if value is None or value != value else f"{value:.4f}"
+
+
 def print_summary(summary: dict, cfg: RunConfig) -> None:
     if summary.get("failure"):
         print(f"run failed: {summary['failure']}")
@@ -182,8 +191,9 @@ def print_summary(summary: dict, cfg: RunConfig) -> None:
              f"sim {summary['sim_time_s']} s in {summary['wall_time_s']} s wall"]
     if cfg.mode == "run" and summary.get("stop_time_s") is not None:
         parts.append(f"stopped at {summary['stop_time_s']:.3f} s after {summary['stop_distance_m']:.2f} m")
-    if cfg.mode == "run" and summary.get("max_slip") is not None:
-        parts.append(f"max slip {summary['max_slip']:.4f} (above 10 m/s {summary['max_slip_above_10ms']:.4f})")
+    if cfg.mode == "run" and summary.get("max_slip_all_speeds") is not None:
+        parts.append(f"max slip above 10 m/s {_slip(summary.get('max_slip_above_10ms'))}, above the ABS cut-out "
+                     f"{_slip(summary.get('max_slip_active'))} (all speeds {_slip(summary['max_slip_all_speeds'])})")
     if summary.get("ideal_stop_distance_m"):
         parts.append(f"ideal stop {summary['ideal_stop_distance_m']:.2f} m")
     parts.append(f"deadline misses {summary['deadline_misses']}, frames rejected {summary['frames_rejected']}")

@@ -73,7 +73,37 @@ def ema_calibration(cfg: RunConfig, inproc: InProcess | None = None) -> dict:
     return cal
 
 
-def _firmware_controller(kind: str, cal: dict):
+def user_law(spec: str, kind: str):
+    """A control law of the user's, `FILE.py:CLASS` (a class with init() -> state and step(state, inputs) ->
+    (state, outputs) on raw integers, docs/contracts.md), instantiated without arguments: it replaces the
+    firmware in the node, whose runner keeps E2E, SecOC and the task schedule."""
+    import importlib.util
+
+    path, sep, name = spec.rpartition(":")
+    if not sep or not path or not name:
+        raise UserError(f"--{kind}-law {spec}: write FILE.py:CLASS, e.g. examples/my_abs.py:MyAbs")
+    file = Path(path)
+    if not file.is_file():
+        raise UserError(f"--{kind}-law {spec}: no file {file}")
+    module_spec = importlib.util.spec_from_file_location(f"abs_hil_user_{kind}_law", file)
+    module = importlib.util.module_from_spec(module_spec)
+    try:
+        module_spec.loader.exec_module(module)
+    except Exception as exc:  # noqa: BLE001 - the user's file: one line, not a traceback
+        raise UserError(f"--{kind}-law {spec}: importing {file} failed ({type(exc).__name__}: {exc})") from exc
+    cls = getattr(module, name, None)
+    if cls is None:
+        raise UserError(f"--{kind}-law {spec}: {file} has no {name}")
+    law = cls()
+    if not callable(getattr(law, "init", None)) or not callable(getattr(law, "step", None)):
+        raise UserError(f"--{kind}-law {spec}: {name} needs init() and step(state, inputs) methods "
+                        "(docs/contracts.md)")
+    return law
+
+
+def _firmware_controller(kind: str, cal: dict, law: str | None = None):
+    if law:
+        return user_law(law, kind)
     if os.environ.get("ABS_HIL_STUB_LAWS"):
         # stub laws (tools/nodes/stub_laws.py), so that the runtime tests exercise the bus and the nodes
         # independently of the firmware
@@ -120,11 +150,11 @@ def make_controller_node(role: str, cfg: RunConfig, db: BusDatabase, inproc: InP
         return IntruderNode(db, cfg.faults, cfg.seed, lockstep=not cfg.realtime)
     if role == "abs":
         cal = abs_calibration(cfg, inproc)
-        return controller_node(db, "abs", "ABS", _firmware_controller("abs", cal), cfg,
+        return controller_node(db, "abs", "ABS", _firmware_controller("abs", cal, cfg.abs_law), cfg,
                                source=f"ABS calibration {cfg.abs_calibration or 'calibration/abs.toml'}")
     if role == "ema":
         cal = ema_calibration(cfg, inproc)
-        return controller_node(db, "ema", "EMA", _firmware_controller("ema", cal), cfg,
+        return controller_node(db, "ema", "EMA", _firmware_controller("ema", cal, cfg.ema_law), cfg,
                                source=f"EMA calibration {cfg.ema_calibration or 'calibration/ema.toml'}")
     if role == "siggen":
         from tools.nodes.siggen import SignalGenerator

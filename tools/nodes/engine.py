@@ -178,8 +178,10 @@ def linger(plant, link) -> None:
         late.extend(frames)
     plant.record_pending()
     if late and plant.recorder is not None:
+        from tools.nodes.recorder import LOG_EPOCH_S
+
         t = plant.ticks * (BASE_PERIOD_MS / 1000.0)
-        plant.recorder.frames(late, [t] * len(late), own=False)
+        plant.recorder.frames(late, [t] * len(late), own=False, log_offset=LOG_EPOCH_S)
 
 
 def _run_controller_realtime(node, link, should_exit, stats: dict) -> None:

@@ -23,6 +23,10 @@ from pathlib import Path
 from tools.frames import TICK_MESSAGES, BusDatabase, Frame
 
 CSV_FLUSH_ROWS = 500
+# Lockstep bus logs start at this epoch (2000-01-01T00:00:00Z) instead of 0, which can-utils (log2asc) and Vector
+# tools take for "no time"; the same for every run, so the logs stay byte-identical. signals.csv, plant.csv and
+# the bus load keep simulated time from 0. Real-time logs carry the wall clock.
+LOG_EPOCH_S = 946_684_800.0
 
 
 def _segment_format(codec):
@@ -96,12 +100,13 @@ class RunRecorder:
         (sorted) at t_replies."""
         self._log_queue.append((t_own, own, t_replies, replies))
 
-    def frames(self, frames, stamps, own: bool) -> None:
-        """Real time: frames for bus.log in arrival order with their timestamps (own: sent by the plant)."""
+    def frames(self, frames, stamps, own: bool, log_offset: float = 0.0) -> None:
+        """Real time: frames for bus.log in arrival order with their timestamps (own: sent by the plant); in
+        lockstep (the late frames after the stop tick) simulated stamps, logged `log_offset` later."""
         log, load, channels = self.log, self.load, self.channels
         for frame, t in zip(frames, stamps):
             if log is not None:
-                log.write(frame, channels.get(frame.bus, frame.bus), t, is_rx=not own)
+                log.write(frame, channels.get(frame.bus, frame.bus), t + log_offset, is_rx=not own)
             if load is not None:
                 load.add_frame(frame.bus, frame.arbitration_id, frame.data, frame.is_extended, frame.is_remote, t)
 
@@ -112,7 +117,7 @@ class RunRecorder:
             log, load, channels = self.log, self.load, self.channels
             for t_own, own, t_replies, replies in self._log_queue:
                 if log is not None:
-                    log.write_tick(t_own, own, t_replies, replies, channels)
+                    log.write_tick(t_own + LOG_EPOCH_S, own, t_replies + LOG_EPOCH_S, replies, channels)
                 if load is not None:
                     load.add_tick(t_own, own, t_replies, replies)
             self._log_queue.clear()

@@ -84,8 +84,8 @@ class RecorderPipe:
     def lockstep_tick(self, tick: int, t_own: float, own, t_replies: float, replies) -> None:
         self._items.append((2, t_own, own, t_replies, [tuple(f) for f in replies]))
 
-    def frames(self, frames, stamps, own: bool) -> None:
-        self._items.append((3, [tuple(f) for f in frames], list(stamps), own))
+    def frames(self, frames, stamps, own: bool, log_offset: float = 0.0) -> None:
+        self._items.append((3, [tuple(f) for f in frames], list(stamps), own, log_offset))
 
     def drain(self) -> None:
         """Nothing to do here: the writer drains as batches arrive."""
@@ -164,7 +164,7 @@ def main() -> int:
                 elif kind == 2:
                     rec.lockstep_tick(0, item[1], item[2], item[3], [new_frame(Frame, f) for f in item[4]])
                 else:
-                    rec.frames([new_frame(Frame, f) for f in item[1]], item[2], item[3])
+                    rec.frames([new_frame(Frame, f) for f in item[1]], item[2], item[3], item[4])
             rec.drain()
     finally:
         rec.close()

@@ -47,7 +47,7 @@ def run(args) -> int:
     code = 0
     results = {}
     for variant in variants:
-        out = Path(args.out) / variant if len(variants) > 1 else Path(args.out)
+        out = Path(busopts.out_folder(args)) / variant if len(variants) > 1 else Path(busopts.out_folder(args))
         cfg = RunConfig(out=str(out), mode="ema-bench", duration=args.duration, realtime=args.realtime,
                         ema_variant=variant, signal=args.signal, freq=args.freq, low=args.low,
                         high=args.high, plant_config=args.plant_config, ema_calibration=args.ema_calibration,

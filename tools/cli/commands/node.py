@@ -2,7 +2,8 @@
 
 Start the controller nodes first and the plant last: the plant owns time and starts it.
 On the default bus, first start a server with `abs-hil bus-server PATH` and pass
-`-i abs_hil_local --bus-kwargs socket=PATH` to every node.
+`-i abs_hil_local --bus-kwargs socket=PATH` to every node (its channels are brake and actuator).
+`--abs-law FILE.py:CLASS` runs your own control law in the ABS node (README: replace a node with your own).
 """
 from __future__ import annotations
 
@@ -34,12 +35,12 @@ def run(args) -> int:
     if args.mil:
         raise UserError("--mil runs all nodes in one process: use `abs-hil run --mil`")
     cfg = RunConfig(
-        out=args.out, runway=args.runway, speed=args.speed, duration=args.duration, realtime=args.realtime,
+        out=busopts.out_folder(args), runway=args.runway, speed=args.speed, duration=args.duration, realtime=args.realtime,
         mode="ema-bench" if args.ema_bench else "run", abs_variant=args.abs_variant,
         ema_variant=args.ema_variant, pilot_demand_kg=args.pilot_demand_kg,
         pilot_profile=pilot_points(args.pilot_profile), plant_config=args.plant_config,
         abs_calibration=args.abs_calibration, ema_calibration=args.ema_calibration, log_name=args.log_name,
-        tick_timeout_s=args.tick_timeout)
+        tick_timeout_s=args.tick_timeout, abs_law=args.abs_law, ema_law=args.ema_law)
     cfg.buses, needs_server = busopts.resolve_buses(args)
     if needs_server:
         raise UserError("a node alone needs a running bus: start `abs-hil bus-server /tmp/abs-hil.sock` and pass "

@@ -13,7 +13,7 @@ def add_subparser(subparsers) -> None:
         description="Run the paper's section 4 campaign (Fig 8: EMA sine PID vs proposed; Fig 9: EMA triangle "
                     "with/without fuzzy; Figs 10, 11: dry/icy braking from 72 m/s, PID vs proposed ABS) and "
                     "draw the figures laid out like the paper's. Exit code 1 when a run errors or a criterion "
-                    "fails (the proposed ABS must keep max_slip < lambda_max).")
+                    "fails (the proposed ABS must keep max_slip_above_10ms < lambda_max).")
     parser.add_argument("--out", default="runs/paper", help="output folder (default runs/paper)")
     parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: the cores)")
     parser.add_argument("--mil", action="store_true", help="every run in one process (model in the loop)")

@@ -51,20 +51,25 @@ def add_scenario_args(parser) -> None:
     parser.add_argument("--plant-config", help="TOML file of plant parameter overrides")
     parser.add_argument("--abs-calibration", help="ABS calibration TOML (default calibration/abs.toml)")
     parser.add_argument("--ema-calibration", help="EMA calibration TOML (default calibration/ema.toml)")
+    parser.add_argument("--abs-law", metavar="FILE.py:CLASS",
+                        help="your own ABS control law in place of the firmware (init/step on raw integers, "
+                             "docs/contracts.md; e.g. examples/my_abs.py:MyAbs)")
+    parser.add_argument("--ema-law", metavar="FILE.py:CLASS", help="your own EMA control law, likewise")
 
 
 def run(args) -> int:
     cfg = RunConfig(
-        out=args.out, runway=args.runway, speed=args.speed, duration=args.duration,
+        out=busopts.out_folder(args), runway=args.runway, speed=args.speed, duration=args.duration,
         realtime=args.realtime, abs_variant=args.abs_variant, abs_runway=args.abs_runway, ema_variant=args.ema_variant,
         pilot_demand_kg=args.pilot_demand_kg, pilot_profile=pilot_points(args.pilot_profile),
         plant_config=args.plant_config,
         abs_calibration=args.abs_calibration, ema_calibration=args.ema_calibration,
         log_name=args.log_name, tick_timeout_s=args.tick_timeout, faults=load_faults_file(args.faults),
-        secoc_keys=args.secoc_keys, seed=args.seed)
+        secoc_keys=args.secoc_keys, seed=args.seed, abs_law=args.abs_law, ema_law=args.ema_law)
     if cfg.faults and args.mil:
-        raise UserError("--faults needs the nodes as separate processes (node faults, the intruder, the fault "
-                        "report): leave out --mil")
+        from tools.mil import check_mil_faults
+
+        check_mil_faults(cfg)
     code = busopts.execute(cfg, args)
     if cfg.faults:
         summary_path = Path(cfg.out) / "summary.json"

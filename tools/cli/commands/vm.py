@@ -30,6 +30,7 @@ def add_subparser(subparsers) -> None:
                         help="set an environment variable inside the VM (repeatable); the host's environment is not passed")
     parser.add_argument("--memory", default=vm.DEFAULT_MEMORY, help=f"guest memory (default {vm.DEFAULT_MEMORY})")
     parser.add_argument("--cpus", type=int, default=vm.DEFAULT_CPUS, help=f"guest CPUs (default {vm.DEFAULT_CPUS})")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress line while the VM runs")
     parser.add_argument("-v", "--verbose", action="store_true", help="print boot time and where the VM's files are")
     parser.add_argument("vm_command", nargs=argparse.REMAINDER, metavar="-- COMMAND...",
                         help="the command to run inside the VM (after --)")
@@ -55,8 +56,14 @@ def run(args) -> int:
         env[key] = value
     # A single argument with spaces is taken as a shell command line ("cmd1 && cmd2"); several are argv.
     shell_command = command[0] if len(command) == 1 else command
-    result = vm.run_in_vm(shell_command, rwdir=args.rwdir, timeout=args.timeout, env=env,
-                          memory=args.memory, cpus=args.cpus)
+    from tools.progress import VmProgress
+
+    bar = VmProgress(args.quiet)
+    try:
+        result = vm.run_in_vm(shell_command, rwdir=args.rwdir, timeout=args.timeout, env=env,
+                              memory=args.memory, cpus=args.cpus, progress=bar if bar.how else None)
+    finally:
+        bar.close()
     sys.stdout.write(result.output)
     sys.stdout.flush()
     if args.verbose:

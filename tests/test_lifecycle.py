@@ -1,0 +1,74 @@
+"""Processes never outlive their run: nodes and the bus server end when the launcher dies by any signal
+(SIGKILL included: tools/lifecycle.py), and the bus server's temporary folder goes with them."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+psutil = pytest.importorskip("psutil")
+
+pytestmark = pytest.mark.hil
+
+
+def _alive(procs) -> list:
+    out = []
+    for p in procs:
+        try:
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE:
+                out.append(p)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+def _start(tmp_path: Path, stub_controllers):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp), "ABS_HIL_PROGRESS": "0"}
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "tools", "run", "--duration", "120", "--out", str(out),
+                             *stub_controllers], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    launcher = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 60
+    children = []
+    while time.monotonic() < deadline:     # bus server, ABS, EMA and the plant, and time running
+        children = launcher.children(recursive=True)
+        if len(children) >= 4 and (out / "bus.log").exists() and (out / "bus.log").stat().st_size > 0:
+            break
+        time.sleep(0.1)
+    else:
+        proc.kill()
+        pytest.fail(f"the run did not start: {proc.stderr.read().decode()[-500:] if proc.poll() is not None else ''}")
+    assert list(tmp.glob("abs-hil-bus-*")), "the bus server's private folder should exist while it runs"
+    return proc, children, tmp
+
+
+def test_sigkill_of_the_launcher_leaves_no_process_and_no_folder(tmp_path, stub_controllers):
+    proc, children, tmp = _start(tmp_path, stub_controllers)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and (_alive(children) or list(tmp.iterdir())):
+        time.sleep(0.05)
+    left = _alive(children)
+    for p in left:
+        p.kill()
+    assert not left, f"still running 2 s after SIGKILL of the launcher: {[p.cmdline()[-3:] for p in left]}"
+    assert not list(tmp.iterdir()), f"left in the temporary folder: {list(tmp.iterdir())}"
+
+
+def test_sighup_of_the_launcher_stops_the_run_cleanly(tmp_path, stub_controllers):
+    proc, children, tmp = _start(tmp_path, stub_controllers)
+    proc.send_signal(signal.SIGHUP)            # a closed terminal
+    code = proc.wait(30)
+    assert code == 130
+    assert not _alive(children)
+    assert not list(tmp.iterdir())
+    assert b"Traceback" not in proc.stderr.read()
