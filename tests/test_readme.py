@@ -38,7 +38,7 @@ OUTPUTS: dict[str, tuple[list[str], list[str]]] = {
     "abs-hil run --runway icy --out runs/icy": (
         ["runs/icy/summary.json", "runs/bench-sine/pid/summary.json", "runs/bench-sine/pftsmc/summary.json",
          "runs/plant-dry.csv"], ["rms_error_kg", "brake"]),
-    "abs-hil bus-server /tmp/abs-hil.sock &": (
+    "abs-hil bus-server /tmp/abs-hil.sock & server=$!": (
         ["runs/hand/bus.log", "runs/hand/plant.csv", "runs/hand/node-abs.json", "runs/hand/node-ema.json"],
         ["default bus serving on /tmp/abs-hil.sock", '"name": "plant"']),
     "abs-hil vm --rwdir runs --timeout 1200 -- abs-hil run -i socketcan -c vcan0 --duration 1 --out runs/vm": (

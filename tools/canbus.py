@@ -57,7 +57,7 @@ class LocalBus(can.BusABC):
             raise can.CanInitializationError(f"abs_hil_local: bad channel {channel!r}: give a name such as brake")
         sock = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
         try:
-            sock.connect(path)
+            _connect(sock, path, float(kwargs.pop("connect_timeout", CONNECT_WAIT_S)))
             sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 1 << 20)
             sock.sendall(b"%s %s %d\n" % (HELLO_MAGIC, ",".join(names).encode(), 1 if receive_own_messages else 0))
             reply = _read_line(sock, 10.0)
@@ -154,6 +154,23 @@ class LocalBus(can.BusABC):
             if not ready:
                 return False
         return True
+
+
+CONNECT_WAIT_S = 10.0     # a node started together with its bus server (README) waits this long for the socket
+
+
+def _connect(sock: _socket.socket, path: str, wait_s: float) -> None:
+    """Connect to the bus server's socket, waiting up to `wait_s` for it to appear (a server started a moment
+    earlier in the same shell line may not be listening yet)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            sock.connect(path)
+            return
+        except (FileNotFoundError, ConnectionRefusedError):
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.05)
 
 
 def _read_line(sock: _socket.socket, timeout: float) -> bytes:

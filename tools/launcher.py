@@ -219,8 +219,8 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     `watch(nodes, cfg_path)` (default: stop at the first unexpected death); stop them all; write the summary.
     `progress(simulated seconds)` is called as the plant's time advances. Returns (summary, exit code per role)."""
     node_class = node_class or NodeProcess
+    preflight(cfg)                   # the user's mistakes before anything is written or started
     out = prepare_out(Path(cfg.out))
-    preflight(cfg)
     server = BusServer(realtime=cfg.realtime) if start_server else None
     if server is not None:
         for spec in cfg.buses.values():

@@ -57,8 +57,8 @@ def check_mil_faults(cfg: RunConfig) -> None:
 
 def run_mil(cfg: RunConfig, progress=None) -> dict:
     check_mil_faults(cfg)
-    out = prepare_out(Path(cfg.out))
     preflight(cfg)
+    out = prepare_out(Path(cfg.out))
     cfg.save(out / "run_config.json")
     db = BusDatabase.shared()
     started = time.monotonic()

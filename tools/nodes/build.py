@@ -85,10 +85,12 @@ def user_law(spec: str, kind: str):
     file = Path(path)
     if not file.is_file():
         raise UserError(f"--{kind}-law {spec}: no file {file}")
-    module_spec = importlib.util.spec_from_file_location(f"abs_hil_user_{kind}_law", file)
-    module = importlib.util.module_from_spec(module_spec)
+    from importlib.machinery import SourceFileLoader
+
+    loader = SourceFileLoader(f"abs_hil_user_{kind}_law", str(file))
+    module = importlib.util.module_from_spec(importlib.util.spec_from_loader(loader.name, loader))
     try:
-        module_spec.loader.exec_module(module)
+        loader.exec_module(module)
     except Exception as exc:  # noqa: BLE001 - the user's file: one line, not a traceback
         raise UserError(f"--{kind}-law {spec}: importing {file} failed ({type(exc).__name__}: {exc})") from exc
     cls = getattr(module, name, None)

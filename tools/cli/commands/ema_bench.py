@@ -54,7 +54,9 @@ def run(args) -> int:
                         log_name=args.log_name, tick_timeout_s=args.tick_timeout)
         code = max(code, busopts.execute(cfg, copy.copy(args)))
         results[variant] = json.loads((out / "summary.json").read_text())
-    print(f"{args.signal} {args.freq:g} Hz {args.low:g}-{args.high:g} kg, metrics after the first second:")
+    window = next(iter(results.values())).get("metrics_window_s") or [1.0, args.duration]
+    print(f"{args.signal} {args.freq:g} Hz {args.low:g}-{args.high:g} kg, metrics from {window[0]:g} s to "
+          f"{window[1]:g} s:")
     width = max(len(k) for k in METRICS) + 1
     print(f"  {'metric':<{width}}" + "".join(f"{v:>15}" for v in variants))
     for key in METRICS:
