@@ -227,8 +227,12 @@ def test_fault_campaign_is_a_campaign_with_frames_lost_checked_everywhere():
 
     camp = load_campaign(Path(__file__).resolve().parents[1] / "campaigns" / "faults.toml")
     assert len(camp.scenarios) >= 16
+    from tools.faults import INTRUDER_TYPES
+
     for sc in camp.scenarios:
-        assert sc.values["faults"] and not sc.values["mil"], sc.id
+        intruder = all(f["type"] in INTRUDER_TYPES for f in sc.values["faults"])
+        # the intruder rows in one process (their counts repeat on every run); every other row as processes
+        assert sc.values["faults"] and sc.values["mil"] == intruder, sc.id
         assert "frames_lost == 0" in sc.values["criteria"], sc.id
 
 

@@ -186,7 +186,7 @@ def _slip(value) -> str:
 
 def print_summary(summary: dict, cfg: RunConfig) -> None:
     if summary.get("failure"):
-        print(f"run failed: {summary['failure']}")
+        print(f"run failed: {summary['failure']}", file=sys.stderr)
     parts = [f"{summary['process_mode']} {summary['time_mode']} on {summary['transport']}",
              f"sim {summary['sim_time_s']} s in {summary['wall_time_s']} s wall"]
     if cfg.mode == "run" and summary.get("stop_time_s") is not None:
@@ -198,4 +198,5 @@ def print_summary(summary: dict, cfg: RunConfig) -> None:
         parts.append(f"ideal stop {summary['ideal_stop_distance_m']:.2f} m")
     parts.append(f"deadline misses {summary['deadline_misses']}, frames rejected {summary['frames_rejected']}")
     print("; ".join(p for p in parts if p))
-    print(f"outputs in {cfg.out}/: {cfg.log_name}, plant.csv, signals.csv, summary.json")
+    written = [n for n in (cfg.log_name, "plant.csv", "signals.csv", "summary.json") if (Path(cfg.out) / n).exists()]
+    print(f"outputs in {cfg.out}/: {', '.join(written) if written else 'none'}")
