@@ -57,7 +57,7 @@ class LocalBus(can.BusABC):
             raise can.CanInitializationError(f"abs_hil_local: bad channel {channel!r}: give a name such as brake")
         sock = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
         try:
-            sock.connect(path)
+            _connect(sock, path, float(kwargs.pop("connect_timeout", CONNECT_WAIT_S)))
             sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 1 << 20)
             sock.sendall(b"%s %s %d\n" % (HELLO_MAGIC, ",".join(names).encode(), 1 if receive_own_messages else 0))
             reply = _read_line(sock, 10.0)
@@ -154,6 +154,23 @@ class LocalBus(can.BusABC):
             if not ready:
                 return False
         return True
+
+
+CONNECT_WAIT_S = 10.0     # a node started together with its bus server (README) waits this long for the socket
+
+
+def _connect(sock: _socket.socket, path: str, wait_s: float) -> None:
+    """Connect to the bus server's socket, waiting up to `wait_s` for it to appear (a server started a moment
+    earlier in the same shell line may not be listening yet)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            sock.connect(path)
+            return
+        except (FileNotFoundError, ConnectionRefusedError):
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.05)
 
 
 def _read_line(sock: _socket.socket, timeout: float) -> bytes:
@@ -419,13 +436,22 @@ def _explain_open_failure(spec: BusSpec, exc: BaseException) -> str:
 
 
 def python_can_config() -> tuple[str | None, str | None]:
-    """(interface, channel) from python-can's config file or CAN_INTERFACE/CAN_CHANNEL, if set."""
+    """(interface, channel) from python-can's config file (~/.canrc, ./can.ini, ...) or CAN_INTERFACE/CAN_CHANNEL,
+    if set; an unknown interface or an unreadable file there is the user's to fix (UserError), not ignored."""
     try:
-        config = can.util.load_config()
-    except (can.CanInterfaceNotImplementedError, can.CanError, ValueError, OSError):
-        return None, None
+        config = dict(can.util.load_file_config())
+    except (UnicodeDecodeError, ValueError, OSError, can.CanError) as exc:
+        raise UserError(f"python-can's config file (~/.canrc or can.ini) cannot be read ({type(exc).__name__}: "
+                        f"{exc}); fix or remove it") from None
+    from_env = can.util.load_environment_config()
+    config.update(from_env)
+    interface = config.get("interface") or config.get("bustype")
+    if interface is not None and not known_interface(str(interface)):
+        where = "CAN_INTERFACE" if "interface" in from_env else "python-can's config file (~/.canrc or can.ini)"
+        raise UserError(f"{where} names an unknown CAN interface '{interface}': use one of "
+                        f"{', '.join(sorted(valid_interfaces()))}, or remove it for the default bus")
     channel = config.get("channel")
-    return config.get("interface"), (str(channel) if channel is not None else None)
+    return (str(interface) if interface else None), (str(channel) if channel is not None else None)
 
 
 def valid_interfaces() -> frozenset[str]:

@@ -22,14 +22,43 @@ def inprocess_buses() -> dict:
 
 def build_nodes(cfg: RunConfig, db: BusDatabase, inproc: build.InProcess | None = None):
     """The plant and the controller nodes of `cfg`, for one process."""
-    controllers = [build.make_controller_node(role, cfg, db, inproc) for role in cfg.controller_roles]
+    roles = list(cfg.controller_roles) + list(cfg.fault_nodes)      # the intruder: one more node on the router
+    controllers = [build.make_controller_node(role, cfg, db, inproc) for role in roles]
     plant = build.make_plant_node(cfg, db, {b: b for b in BUSES}, inproc)
     return plant, controllers
 
 
-def run_mil(cfg: RunConfig) -> dict:
-    out = prepare_out(Path(cfg.out))
+def _ticking(progress, every: int = 100):
+    """engine.run_inprocess's should_exit, reporting the simulated time to `progress` every `every` ticks."""
+    from tools.frames import BASE_PERIOD_MS
+
+    count = 0
+
+    def check() -> bool:
+        nonlocal count
+        count += 1
+        if count % every == 0:
+            progress(count * BASE_PERIOD_MS / 1000.0)
+        return False
+
+    return check
+
+
+def check_mil_faults(cfg: RunConfig) -> None:
+    """MIL takes every fault but those of node processes (kill, stop, restart)."""
+    from tools.errors import UserError
+    from tools.faults import NODE_TYPES
+
+    node_faults = sorted({f.get("type") for f in cfg.faults if isinstance(f, dict) and f.get("type") in NODE_TYPES})
+    if node_faults:
+        raise UserError(f"faults of type {', '.join(node_faults)} need the nodes as separate processes: leave out "
+                        "--mil (mil = false in a campaign)")
+
+
+def run_mil(cfg: RunConfig, progress=None) -> dict:
+    check_mil_faults(cfg)
     preflight(cfg)
+    out = prepare_out(Path(cfg.out))
     cfg.save(out / "run_config.json")
     db = BusDatabase.shared()
     started = time.monotonic()
@@ -42,7 +71,8 @@ def run_mil(cfg: RunConfig) -> dict:
         if virtual:
             from tools.canbus import open_link
 
-            controllers = [build.make_controller_node(role, cfg, db) for role in cfg.controller_roles]
+            controllers = [build.make_controller_node(role, cfg, db)
+                           for role in list(cfg.controller_roles) + list(cfg.fault_nodes)]
             pairs = [(node, open_link({b: cfg.bus_spec(b) for b in node.buses})) for node in controllers]
             plant_link = open_link({b: cfg.bus_spec(b) for b in BUSES})
             links = [link for _, link in pairs] + [plant_link]
@@ -53,7 +83,7 @@ def run_mil(cfg: RunConfig) -> dict:
         else:
             plant, controllers = build_nodes(cfg, db, build.InProcess(write_files=True))
             loop_started = time.monotonic()
-            engine.run_inprocess(plant, controllers)
+            engine.run_inprocess(plant, controllers, _ticking(progress) if progress else (lambda: False))
             loop_s = time.monotonic() - loop_started
     finally:
         shared = {"pid": os.getpid(), "cpu_time_s": round(time.process_time(), 3),   # one process for all
@@ -68,4 +98,9 @@ def run_mil(cfg: RunConfig) -> dict:
             link.close()
     wall = time.monotonic() - started
     codes = {"plant": 0, **{node.name: 0 for node in controllers}}
-    return finish_run(cfg, out, wall, "mil", codes, None, False)
+    summary = finish_run(cfg, out, wall, "mil", codes, None, False)
+    if cfg.faults:
+        from tools.faultrun import add_fault_report
+
+        summary = add_fault_report(cfg, summary, codes, [])
+    return summary

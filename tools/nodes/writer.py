@@ -3,7 +3,7 @@ bus.log, signals.csv, plant.csv, metrics and bus load are produced beside the lo
 at lower priority (nice), instead of inside it.
 
 The plant side (`RecorderPipe`) has the recorder's interface; it batches what each tick hands over (frames,
-truth rows) and writes a batch every `BATCH_TICKS` ticks: a 4-byte length and a `marshal`
+truth rows) and writes a batch every `BATCH_TICKS` ticks: a 4-byte length and a `pickle`
 payload. The writer (`python -m tools.nodes.writer`) reads until end of file, which comes when the plant
 closes the pipe or dies: either way it writes everything it has received, so no run loses its log, and it
 never outlives the plant. Its last act is one JSON line of results on stdout.
@@ -80,8 +80,8 @@ class RecorderPipe:
     def lockstep_tick(self, tick: int, t_own: float, own, t_replies: float, replies) -> None:
         self._items.append((2, t_own, own, t_replies, replies))
 
-    def frames(self, frames, stamps, own: bool) -> None:
-        self._items.append((3, frames, list(stamps), own))
+    def frames(self, frames, stamps, own: bool, log_offset: float = 0.0) -> None:
+        self._items.append((3, frames, list(stamps), own, log_offset))
 
     def drain(self) -> None:
         """Nothing to do here: the writer drains as batches arrive."""
@@ -157,7 +157,7 @@ def main() -> int:
                 elif kind == 2:
                     rec.lockstep_tick(0, item[1], item[2], item[3], item[4])
                 else:
-                    rec.frames(item[1], item[2], item[3])
+                    rec.frames(item[1], item[2], item[3], item[4])
             rec.drain()
     finally:
         rec.close()
