@@ -91,10 +91,10 @@ def _metrics_where_every_claim_holds() -> dict:
     for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
         lam = cl.PAPER[runway]["lambda_max"]
         for sfx in ("", "-paper-calibration"):
-            m[f"{fig}/proposed{sfx}"] = {"max_slip_active": 0.9 * lam, "max_slip": 0.8 * lam,
+            m[f"{fig}/proposed{sfx}"] = {"max_slip_active": 0.9 * lam, "max_slip_above_10ms": 0.8 * lam,
                                          "time_above_lambda_max_active_s": 0.0, "distance_vs_ideal": 0.002,
                                          "time_vs_ideal": 0.015}
-            m[f"{fig}/pid{sfx}"] = {"max_slip_active": 1.5 * lam, "max_slip": 1.2 * lam}
+            m[f"{fig}/pid{sfx}"] = {"max_slip_active": 1.5 * lam, "max_slip_above_10ms": 1.2 * lam}
     m["fig8/pid"] = {"pressure_rms_error_kg": 1.0, "phase_lag_ms": 2.0}
     for sid in ("fig8/proposed", "fig8/proposed-paper-gains"):
         m[sid] = {"pressure_rms_error_kg": 0.5, "phase_lag_ms": -0.5}

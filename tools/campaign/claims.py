@@ -137,11 +137,11 @@ def _blf_limit(fig: str, runway: str) -> Claim:
     return Claim(
         id=f"blf-slip-below-lambda-max-{runway}",
         claim=f"The BLF ABS keeps the slip below λmax on the {runway} runway (Fig {fig[3:]}d)",
-        metric=f"max_slip_active < {lam:g}, slip {ABS_RANGE}; max_slip (v > 10 m/s) and "
+        metric=f"max_slip_active < {lam:g}, slip {ABS_RANGE}; max_slip_above_10ms (v > 10 m/s) and "
                "time_above_lambda_max_active_s shown",
         paper=f"λmax = {lam:g} (λ* = {pv['lambda_star']:g}, μ* = {pv['mu_star']:g}), from 72 m/s; no measured slip",
         cases=tuple(Case(label, cond, (Below(run, "max_slip_active", lam),),
-                         ((run, "max_slip"), (run, "time_above_lambda_max_active_s")))
+                         ((run, "max_slip_above_10ms"), (run, "time_above_lambda_max_active_s")))
                     for label, cond, run in (("paper calibration", PAPER_BLF, paper_run),
                                              ("default calibration", DEFAULT_BLF, default_run))))
 
@@ -194,10 +194,10 @@ CLAIMS: tuple[Claim, ...] = (
     _blf_limit("fig11", "icy"),
     Claim(id="pid-exceeds-lambda-max-icy",
           claim="The traditional PID cannot restrict the slip on the icy runway: it exceeds λmax (Fig 11c)",
-          metric=f"max_slip_active >= 0.07, slip {ABS_RANGE}; max_slip (v > 10 m/s) shown",
+          metric=f"max_slip_active >= 0.07, slip {ABS_RANGE}; max_slip_above_10ms (v > 10 m/s) shown",
           paper="λmax = 0.07; the paper gives no PID gains and no measured slip",
           cases=tuple(Case(label, cond, (AtLeast(run, "max_slip_active", PAPER["icy"]["lambda_max"]),),
-                           ((run, "max_slip"), (run, "time_above_lambda_max_active_s")))
+                           ((run, "max_slip_above_10ms"), (run, "time_above_lambda_max_active_s")))
                       for label, cond, run in (
                           ("paper calibration", "the paper's calibration (fixed-gain PID)", _abs("fig11", "pid")[0]),
                           ("default calibration", "the default calibration (speed-scheduled PID)",

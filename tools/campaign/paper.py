@@ -56,7 +56,7 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
             s = {"id": f"{fig}/{label}", "mode": "run", "runway": runway, "abs": variant, "ema": "pftsmc-fuzzy",
                  "max_duration": 120.0, **abs_extra}
             if variant == "blf":
-                s["criteria"] = ["max_slip < lambda_max"]
+                s["criteria"] = ["max_slip_above_10ms < lambda_max"]
             sc.append(s)
             sc.append({**s, "id": f"{fig}/{label}{PAPER_SUFFIX}", "abs_calibration_file": ABS_PAPER})
     return {"campaign": {"name": "paper" + ("-quick" if quick else ""),
@@ -299,7 +299,7 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
             rows.append(f"| {label} | " + " | ".join(_f(v) for v in vals)
                         + f" | {pv[k]}: {'yes' if same else '**no**'} |")
         for k, label, claim in (
-                ("max_slip", "max slip (v > 10 m/s)", "proposed: λ < λmax"),
+                ("max_slip_above_10ms", "max slip (v > 10 m/s)", "proposed: λ < λmax"),
                 ("max_slip_active", f"max slip (v > ABS cut-out {_f(g(cols[1][0], 'v_cutout'))} m/s)",
                  "proposed: λ < λmax" + ("; PID cannot restrict the slip" if runway == "icy" else "")),
                 ("time_above_lambda_max_s", "time above λmax (v > 10 m/s), s", "proposed constrains the slip"),
