@@ -44,7 +44,9 @@ def test_paper_campaign_is_the_papers_section_4():
             assert pid["runway"] == pro["runway"] == runway and pid["speed"] == pro["speed"] == 72.0
             assert pid["duration"] is None                                 # to standstill
             assert (pid["abs"], pro["abs"]) == ("pid", "blf")
-            assert pid["mil"] is False                                      # the real multi-process bench
+            # the default calibration on the real multi-process bench; the paper's in one process (the same
+            # frames byte for byte, a third of the wall time)
+            assert pid["mil"] is pro["mil"] is bool(sfx)
             assert pid["ema"] == pro["ema"] == "pftsmc-fuzzy" and pro["ema_calibration"] == {}
             # the paper's laws: Eq 17 unscheduled and a fixed-gain PID; the default schedules both
             cal = abs_calibration(pro)
@@ -52,6 +54,7 @@ def test_paper_campaign_is_the_papers_section_4():
 
 
 @pytest.mark.hil
+@pytest.mark.slow
 def test_paper_quick_writes_four_figures_and_table(tmp_path, capsys):
     out = tmp_path / "paper"
     code = main(["paper", "--out", str(out), "--quick", "--mil", "--workers", "2", "--no-progress"])
@@ -63,11 +66,19 @@ def test_paper_quick_writes_four_figures_and_table(tmp_path, capsys):
     table = (out / "table.md").read_text()
     for heading in ("## Fig 8", "## Fig 9", "## Fig 10", "## Fig 11"):
         assert heading in table
-    assert "| λmax (calibration) | 0.2 | 0.2 | 0.2 | yes |" in table
-    assert "| λ* (calibration) | 0.054 | 0.054 | 0.054 | yes |" in table
+    assert "| λmax (calibration) | 0.2 | 0.2 | 0.2 | 0.2 | 0.2: yes |" in table
+    assert "| λ* (calibration) | 0.054 | 0.054 | 0.054 | 0.054 | 0.054: yes |" in table
     assert "Quick mode" in table
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["counts"]["pass"] == 13
+    assert summary["counts"]["pass"] == summary["total"] == 19
+    # the claims table, from these runs' summary.json: every row names run folders that exist
+    rows = json.loads((out / "claims.json").read_text())
+    assert {r["id"].split("/")[0] for r in rows} == set(cl.CLAIM_IDS)
+    for r in rows:
+        assert cl.is_verdict(r["verdict"]) and r["runs"]
+        assert all((out / d / "summary.json").is_file() for d in r["runs"])
+    md = (out / "claims.md").read_text()
+    assert "Quick mode" in md and all(f"| `{r['id']}` |" in md for r in rows)
     assert "| PID, Eq 38 gains | discrete PID, tuned | proposed, tuned |" in table and "copper loss, J" in table
     assert (out / "paper_campaign.toml").exists() and (out / "junit.xml").exists()
 
@@ -84,6 +95,10 @@ def test_reproduction_doc_shows_the_figures():
 # ----------------------------------------------------------------------------- the claims table
 from tools.campaign import claims as cl  # noqa: E402
 
+REQUIRED = {"blf-slip-below-lambda-max-dry", "blf-slip-below-lambda-max-icy", "pid-exceeds-lambda-max-icy",
+            "pftsmc-tracks-sine-better-than-pid", "fuzzy-reduces-chattering", "blf-stop-distance-near-ideal-dry",
+            "blf-stop-time-near-ideal-dry", "blf-stop-distance-near-ideal-icy", "blf-stop-time-near-ideal-icy"}
+
 
 def _metrics_where_every_claim_holds() -> dict:
     """Synthetic campaign metrics: every case of every claim holds."""
@@ -91,9 +106,10 @@ def _metrics_where_every_claim_holds() -> dict:
     for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
         lam = cl.PAPER[runway]["lambda_max"]
         for sfx in ("", "-paper-calibration"):
+            # the whole-stop time is 3 % over the ideal (the pilot alone below the cut-out): not the claim's metric
             m[f"{fig}/proposed{sfx}"] = {"max_slip_active": 0.9 * lam, "max_slip_above_10ms": 0.8 * lam,
                                          "time_above_lambda_max_active_s": 0.0, "distance_vs_ideal": 0.002,
-                                         "time_vs_ideal": 0.015}
+                                         "time_vs_ideal": 0.03, "time_vs_ideal_active": 0.0001}
             m[f"{fig}/pid{sfx}"] = {"max_slip_active": 1.5 * lam, "max_slip_above_10ms": 1.2 * lam}
     m["fig8/pid"] = {"pressure_rms_error_kg": 1.0, "phase_lag_ms": 2.0}
     for sid in ("fig8/proposed", "fig8/proposed-paper-gains"):
@@ -109,32 +125,67 @@ def _verdicts(m: dict) -> dict:
 
 
 def test_claims_cover_the_issue_and_name_their_runs():
-    from tools.campaign.spec import parse_campaign
-
-    assert {"blf-slip-below-lambda-max-dry", "blf-slip-below-lambda-max-icy", "pid-exceeds-lambda-max-icy",
-            "pftsmc-tracks-sine-better-than-pid", "fuzzy-reduces-chattering", "blf-stop-near-ideal-dry",
-            "blf-stop-near-ideal-icy"} <= set(cl.REQUIRED_IDS)
+    assert REQUIRED <= set(cl.CLAIM_IDS)
     ids = {s.id for s in parse_campaign(paper_campaign_data(), "paper").scenarios}
     assert cl.runs_needed() <= ids                         # every claim is backed by runs the campaign makes
-    for c in cl.evaluate({}):
-        assert c["runs"] and set(c) >= {"id", "claim", "metric", "ours", "paper", "verdict"}
-        assert all(o["holds"] is None and o["run_status"] == {r: "missing" for r in o["runs"]} for o in c["ours"])
-        assert c["verdict"] == "does not hold"             # no run, no backing
+    rows = cl.evaluate({})
+    assert [r["id"] for r in rows] == list(cl.CLAIM_IDS)   # no run, no split: one row per claim
+    for c in rows:
+        assert c["scenarios"] and c["runs"] == []           # no run folders given
+        assert all(o["holds"] is None and o["run_status"] == {r: "missing" for r in o["scenarios"]}
+                   for o in c["cases"])
+        assert c["verdict"] == "does not hold" and c["ours"] is None   # no run, no backing
+
+
+def test_claims_json_schema():
+    m = _metrics_where_every_claim_holds()
+    m["fig11/proposed-paper-calibration"]["max_slip_active"] = 0.264        # one claim splits into two rows
+    dirs = {sid: f"scenarios/{sid.replace('/', '-')}-0123abcd" for sid in m}
+    rows = json.loads(json.dumps(cl.evaluate(m, {sid: "pass" for sid in m}, dirs)))
+    assert len({r["id"] for r in rows}) == len(rows)
+    for r in rows:
+        assert {"id", "claim", "metric", "ours", "paper", "verdict", "runs"} <= set(r)
+        assert isinstance(r["claim"], str) and 0 < len(r["claim"]) < 160 and isinstance(r["metric"], str)
+        assert isinstance(r["ours"], float)
+        assert r["paper"] is None or isinstance(r["paper"], float)
+        assert cl.is_verdict(r["verdict"])
+        assert r["runs"] and all(d in dirs.values() for d in r["runs"])
+        assert r["runs"] == [dirs[s] for s in r["scenarios"]]
+    by_id = {r["id"]: r for r in rows}
+    assert by_id["blf-slip-below-lambda-max-dry"]["paper"] == 0.2            # the paper's λmax, §4.2
+    assert by_id["pftsmc-tracks-sine-better-than-pid"]["paper"] is None      # the paper gives no number
+    assert by_id["pftsmc-tracks-sine-better-than-pid"]["compared_with"] == 1.0
+    # both rows where the paper's calibration and the default differ, each on its own run
+    paper, default = (by_id[f"blf-slip-below-lambda-max-icy/{c}"] for c in ("paper-calibration", "default-calibration"))
+    assert (paper["verdict"], paper["ours"], paper["runs"]) == (
+        "does not hold", 0.264, [dirs["fig11/proposed-paper-calibration"]])
+    assert default["verdict"] == "holds with " + cl.DEFAULT_BLF and default["runs"] == [dirs["fig11/proposed"]]
+    assert "blf-slip-below-lambda-max-icy" not in by_id
 
 
 def test_claim_verdicts_follow_the_metrics():
     m = _metrics_where_every_claim_holds()
     assert set(_verdicts(m).values()) == {"holds"}
-    # the paper's BLF limit-cycles on ice, the default keeps the slip: holds with the default calibration
+    assert set(_verdicts(m)) == set(cl.CLAIM_IDS)
+    # the paper's BLF limit-cycles on ice, the default keeps the slip: two rows
     m["fig11/proposed-paper-calibration"]["max_slip_active"] = 0.264
     v = _verdicts(m)
-    assert v["blf-slip-below-lambda-max-icy"] == "holds with " + cl.DEFAULT_BLF
+    assert v["blf-slip-below-lambda-max-icy/default-calibration"] == "holds with " + cl.DEFAULT_BLF
+    assert v["blf-slip-below-lambda-max-icy/paper-calibration"] == "does not hold"
     assert v["blf-slip-below-lambda-max-dry"] == "holds"
-    m["fig11/proposed"]["max_slip_active"] = 0.07              # at the limit is not below it
+    m["fig11/proposed"]["max_slip_active"] = 0.07              # at the limit is not below it: one row again
     assert _verdicts(m)["blf-slip-below-lambda-max-icy"] == "does not hold"
     # the PID "exceeds" at the limit, not below it
     m["fig11/pid"]["max_slip_active"], m["fig11/pid-paper-calibration"]["max_slip_active"] = 0.07, 0.0699
-    assert _verdicts(m)["pid-exceeds-lambda-max-icy"] == "holds with the default calibration (speed-scheduled PID)"
+    v = _verdicts(m)
+    assert v["pid-exceeds-lambda-max-icy/default-calibration"] == (
+        "holds with the default calibration (speed-scheduled PID)")
+    assert v["pid-exceeds-lambda-max-icy/paper-calibration"] == "does not hold"
+    m["fig11/pid"]["max_slip_active"] = 0.05
+    assert _verdicts(m)["pid-exceeds-lambda-max-icy"] == "does not hold"
+    # the PFTSMC loses to the PID: does not hold with either gains
+    m["fig8/proposed"]["pressure_rms_error_kg"] = m["fig8/proposed-paper-gains"]["pressure_rms_error_kg"] = 1.2
+    assert _verdicts(m)["pftsmc-tracks-sine-better-than-pid"] == "does not hold"
 
 
 def test_claim_comparisons_need_more_than_the_margin():
@@ -142,27 +193,33 @@ def test_claim_comparisons_need_more_than_the_margin():
     m["fig9/fuzzy"]["chattering_p_kg"] = 0.02 * (1 - 0.5 * cl.MARGIN)        # 0.5 %: no finding
     m["fig9/fuzzy-switching"]["chattering_p_kg"] = 0.02 * 6                   # much worse
     v = _verdicts(m)
-    assert v["fuzzy-reduces-chattering"] == "holds with the paper's gains (k2 = 10)"
+    assert v["fuzzy-reduces-chattering/paper-gains"] == "holds with the paper's gains (k2 = 10)"
+    assert v["fuzzy-reduces-chattering/default-gains"] == v["fuzzy-reduces-chattering/switching-dominated"] == (
+        "does not hold")
     m["fig9/fuzzy"]["chattering_p_kg"] = 0.02 * (1 - 2 * cl.MARGIN)
-    assert _verdicts(m)["fuzzy-reduces-chattering"] == (
-        "holds with the paper's gains (k2 = 10) and the default gains (k2 = 200)")
+    assert _verdicts(m)["fuzzy-reduces-chattering/default-gains"] == "holds with the default gains (k2 = 200)"
     # phase lag compares magnitudes: leading by 3 ms is not a smaller delay than lagging by 2 ms
     m["fig8/proposed"]["phase_lag_ms"], m["fig8/proposed-paper-gains"]["phase_lag_ms"] = -3.0, 1.0
-    assert _verdicts(m)["pftsmc-smaller-phase-lag-than-pid"] == "holds with the paper's gains (k2 = 10)"
+    v = _verdicts(m)
+    assert v["pftsmc-smaller-phase-lag-than-pid/paper-gains"] == "holds with the paper's gains (k2 = 10)"
+    assert v["pftsmc-smaller-phase-lag-than-pid/default-gains"] == "does not hold"
     m["fig8/proposed-paper-gains"]["pressure_rms_error_kg"] = 1.18
-    assert _verdicts(m)["pftsmc-tracks-sine-better-than-pid"] == "holds with the default gains (k2 = 200)"
+    assert _verdicts(m)["pftsmc-tracks-sine-better-than-pid/default-gains"] == "holds with the default gains (k2 = 200)"
 
 
-def test_stop_claim_needs_distance_and_time_and_a_stop():
+def test_stop_claims_use_the_abs_range_time_and_need_a_stop():
     m = _metrics_where_every_claim_holds()
-    m["fig10/proposed"]["time_vs_ideal"] = 1.5 * cl.STOP_TOLERANCE             # distance fine, time not
-    assert _verdicts(m)["blf-stop-near-ideal-dry"] == "holds with " + cl.PAPER_BLF
+    assert _verdicts(m)["blf-stop-time-near-ideal-dry"] == "holds"             # whole-stop time 3 % over: shown only
+    m["fig10/proposed"]["time_vs_ideal_active"] = 1.5 * cl.STOP_TOLERANCE
+    v = _verdicts(m)
+    assert v["blf-stop-time-near-ideal-dry/paper-calibration"] == "holds with " + cl.PAPER_BLF
+    assert v["blf-stop-distance-near-ideal-dry"] == "holds"
     del m["fig10/proposed-paper-calibration"]["distance_vs_ideal"]            # no stop: not backed
     c = next(c for c in cl.evaluate(m, {"fig10/proposed-paper-calibration": "error"})
-             if c["id"] == "blf-stop-near-ideal-dry")
-    assert c["verdict"] == "does not hold"
-    assert c["ours"][0]["holds"] is None and "no distance_vs_ideal" in c["ours"][0]["evidence"]
-    assert c["ours"][0]["run_status"] == {"fig10/proposed-paper-calibration": "error"}
+             if c["id"] == "blf-stop-distance-near-ideal-dry/paper-calibration")
+    assert c["verdict"] == "does not hold" and c["ours"] is None
+    assert c["cases"][0]["holds"] is None and "no distance_vs_ideal" in c["cases"][0]["evidence"]
+    assert c["cases"][0]["run_status"] == {"fig10/proposed-paper-calibration": "error"}
 
 
 def test_verdicts_are_from_the_allowed_set_and_survive_a_round_trip():
@@ -177,3 +234,48 @@ def test_verdicts_are_from_the_allowed_set_and_survive_a_round_trip():
     md = cl.claims_md(claims)
     for c in claims:
         assert f"| `{c['id']}` |" in md and f"**{c['verdict']}**" in md
+
+
+def _fake_campaign(metrics: dict):
+    """A stand-in for the campaign runner: writes each scenario's run folder with a summary.json holding the
+    given campaign metrics (as the worker does), no simulation."""
+    from tools.campaign.report import campaign_summary
+    from tools.campaign.worker import scenario_dir
+
+    def run_campaign(camp, out, **_):
+        blocks = []
+        for sc in camp.scenarios:
+            d = scenario_dir(out, sc)
+            d.mkdir(parents=True)
+            block = {"id": sc.id, "slug": sc.slug, "status": "pass", "metrics": metrics.get(sc.id, {}),
+                     "criteria": [], "complete": True}
+            (d / "summary.json").write_text(json.dumps({"campaign": block}))
+            blocks.append(block)
+        return campaign_summary(camp, blocks, kept=[], interrupted=False, wall_s=0.0, workers=1, scheduler=None)
+    return run_campaign
+
+
+def test_paper_writes_claims_from_the_run_folders(tmp_path, monkeypatch):
+    from tools.campaign import paper, runner
+
+    m = _metrics_where_every_claim_holds()
+    m["fig11/proposed-paper-calibration"]["max_slip_active"] = 0.264
+    monkeypatch.setattr(runner, "run_campaign", _fake_campaign(m))
+    out = tmp_path / "paper"
+    summary = paper.run_paper(out, workers=1, progress=False)
+    rows = json.loads((out / "claims.json").read_text())
+    assert rows == json.loads(json.dumps(summary["claims"]))
+    v = {r["id"]: r["verdict"] for r in rows}
+    assert v["blf-slip-below-lambda-max-icy/paper-calibration"] == "does not hold"
+    assert v["blf-slip-below-lambda-max-dry"] == "holds"
+    for r in rows:                                           # every verdict names run folders that exist in OUT
+        assert r["runs"] and all((out / d / "summary.json").is_file() for d in r["runs"])
+    md = (out / "claims.md").read_text()
+    assert "| `blf-slip-below-lambda-max-icy/paper-calibration` |" in md and "**does not hold**" in md
+    # a run folder whose summary.json is gone backs nothing: its claims do not hold
+    gone = next(r for r in rows if r["id"] == "blf-slip-below-lambda-max-dry")["runs"]
+    for d in gone:
+        (out / d / "summary.json").unlink()
+    again = {r["id"]: r for r in cl.write(out, {r["scenarios"][i]: d for r in rows for i, d in enumerate(r["runs"])})}
+    assert again["blf-slip-below-lambda-max-dry"]["verdict"] == "does not hold"
+    assert again["blf-slip-below-lambda-max-dry"]["runs"] == []

@@ -387,20 +387,27 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
         summary.update(rounded(metrics))
     else:
         summary["metrics"] = metrics
-        summary.update(ideal_stop(cfg))
+        summary.update(ideal_stop(cfg, metrics.get("v_cutout_mps")))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
-def ideal_stop(cfg: RunConfig) -> dict:
-    """The ideal stop (mu held at mu* whenever loaded, plant_sim.ideal, closed form) of the run's plant."""
+def ideal_stop(cfg: RunConfig, v_cutout: float | None = None) -> dict:
+    """The ideal stop (mu held at mu* whenever loaded, plant_sim.ideal, closed form) of the run's plant; with the
+    ABS's cut-out speed also the ideal roll down to that speed (the end of the ABS's range)."""
+    import dataclasses
+
     from plant_sim import load_config
     from plant_sim.ideal import ideal_stop as ideal
     from tools.faults import runway_with_jumps
 
     plant_cfg = load_config(path=cfg.plant_config, runway=runway_with_jumps(cfg.runway, cfg.faults))
     t_ideal, d_ideal = ideal(plant_cfg, cfg.speed)
-    return {"ideal_stop_time_s": round(t_ideal, 4), "ideal_stop_distance_m": round(d_ideal, 3)}
+    out = {"ideal_stop_time_s": round(t_ideal, 4), "ideal_stop_distance_m": round(d_ideal, 3)}
+    if v_cutout is not None and v_cutout > plant_cfg.v_stop:
+        t_cut, d_cut = ideal(dataclasses.replace(plant_cfg, v_stop=float(v_cutout)), cfg.speed)
+        out.update(ideal_cutout_time_s=round(t_cut, 4), ideal_cutout_distance_m=round(d_cut, 3))
+    return out
 
 
 def check_bus_db() -> None:

@@ -76,6 +76,10 @@ class BrakingMetrics:
         self.first_braking: int | None = None
         self.last_braking: int | None = None
         self.airborne_max_p: float | None = None      # touchdown protection: true pressure without weight on wheels
+        # where the aircraft first reaches the ABS's cut-out speed (the end of the ABS's range): the first sample
+        # at or below it (to 1 tick); compared with the ideal stop to the same speed
+        self.cutout_t: float | None = None
+        self.cutout_x: float | None = None
 
     def _segment_at(self, x: float) -> "_Segment":
         k = 0
@@ -112,6 +116,8 @@ class BrakingMetrics:
             if slip >= WHEEL_LOCK_SLIP:
                 self.lock_s += dt
                 seg.lock_s += dt
+        elif v_cut is not None and self.cutout_t is None:
+            self.cutout_t, self.cutout_x = t, row[_X]
         if v > V_MIN_MPS:
             if not slip <= self.max_slip_10:
                 self.max_slip_10 = slip
@@ -146,7 +152,8 @@ class BrakingMetrics:
                "jump_recovery_s": max(later) if later else None,
                "slip_rms_error": math.sqrt(self.slip_err2 / self.n_braking) if self.n_braking else None,
                "mu_utilisation": self.mu_norm_sum / self.n_braking if self.n_braking else None,
-               "airborne_max_pressure_kg": self.airborne_max_p}
+               "airborne_max_pressure_kg": self.airborne_max_p,
+               "v_cutout_mps": self.v_cutout, "cutout_time_s": self.cutout_t, "cutout_distance_m": self.cutout_x}
         if self.first_braking is not None:
             window = slice(self.first_braking, self.last_braking + 1)
             out.update(_tracking(self.ref[window], self.act[window], self.cmd[window], dt, prefix="pressure_"))

@@ -29,6 +29,13 @@ METRICS: dict[str, tuple[str, str]] = {
     "ideal_stop_time_s": ("s", "the ideal stop's time (the same reference)"),
     "time_vs_ideal": ("-", "stop_time_s / ideal_stop_time_s - 1"),
     "distance_vs_ideal": ("-", "stop_distance_m / ideal_stop_distance_m - 1"),
+    "cutout_time_s": ("s", "time at which the aircraft speed first falls to v_cutout (the end of the ABS's range, to one "
+                           "tick); none if it does not"),
+    "cutout_distance_m": ("m", "distance rolled until then"),
+    "ideal_cutout_time_s": ("s", "the ideal stop's time down to v_cutout (plant_sim.ideal with v_stop = v_cutout)"),
+    "time_vs_ideal_active": ("-", "cutout_time_s / ideal_cutout_time_s - 1: the time vs ideal over the ABS's range (below "
+                                  "the cut-out the pilot brakes alone, by design)"),
+    "distance_vs_ideal_active": ("-", "cutout_distance_m / the ideal's distance down to v_cutout - 1"),
     "max_slip_above_10ms": ("-", "maximum slip while v > 10 m/s (both wheels): the paper's braking range"),
     "max_slip": ("-", "the same as max_slip_above_10ms (old name, kept for one release: use max_slip_above_10ms)"),
     "max_slip_all_speeds": ("-", "maximum slip at any speed above 0.5 m/s: 1.0 in every full stop (the wheels lock "
@@ -99,7 +106,8 @@ RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance
             "max_slip_above_10ms", "max_slip_all_speeds",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
             "mu_utilisation", "airborne_max_pressure_kg", "max_slip_ratio_active", "jump_recovery_s",
-            "wheel_lock_time_s", "ideal_stop_time_s", "time_vs_ideal"}
+            "wheel_lock_time_s", "ideal_stop_time_s", "time_vs_ideal", "cutout_time_s", "cutout_distance_m",
+            "ideal_cutout_time_s", "time_vs_ideal_active", "distance_vs_ideal_active"}
 # Evaluated once per runway segment the aircraft reached (a criterion using one of them holds on every segment):
 # the slip metrics and the surface's constants of that segment (summary.json metrics "segments").
 PER_SEGMENT = ("max_slip", "max_slip_active", "time_above_lambda_max_s", "time_above_lambda_max_active_s",
@@ -186,6 +194,13 @@ def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
         m["ideal_stop_time_s"] = t_ideal = summary.get("ideal_stop_time_s")
         if m["stop_time_s"] is not None and t_ideal is not None and math.isfinite(t_ideal) and t_ideal > 0:
             m["time_vs_ideal"] = m["stop_time_s"] / t_ideal - 1.0
+        m["cutout_time_s"], m["cutout_distance_m"] = run.get("cutout_time_s"), run.get("cutout_distance_m")
+        m["ideal_cutout_time_s"] = tc = summary.get("ideal_cutout_time_s")
+        xc = summary.get("ideal_cutout_distance_m")
+        if m["cutout_time_s"] is not None and tc is not None and math.isfinite(tc) and tc > 0:
+            m["time_vs_ideal_active"] = m["cutout_time_s"] / tc - 1.0
+        if m["cutout_distance_m"] is not None and xc is not None and math.isfinite(xc) and xc > 0:
+            m["distance_vs_ideal_active"] = m["cutout_distance_m"] / xc - 1.0
         for name, key in _RUN_METRICS.items():
             m[name] = run.get(key)
         segs = [s for s in run.get("segments") or [] if s.get("entered_s") is not None]

@@ -51,14 +51,19 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
         sc.append({"id": f"fig9/{label}", **fig9, "ema": variant})
         sc.append({"id": f"fig9/{label}-paper-gains", **fig9, "ema": variant, **paper_gains})
         sc.append({"id": f"fig9/{label}-switching", **fig9, "ema": variant, **SWITCHING})
-    for fig, runway in (("fig10", "dry"), ("fig11", "icy")):
+    braking = []
+    for fig, runway in (("fig11", "icy"), ("fig10", "dry")):      # the longest runs first: 2 workers end together
         for variant, label in (("pid", "pid"), ("blf", "proposed")):
             s = {"id": f"{fig}/{label}", "mode": "run", "runway": runway, "abs": variant, "ema": "pftsmc-fuzzy",
                  "max_duration": 120.0, **abs_extra}
             if variant == "blf":
                 s["criteria"] = ["max_slip_above_10ms < lambda_max"]
-            sc.append(s)
-            sc.append({**s, "id": f"{fig}/{label}{PAPER_SUFFIX}", "abs_calibration_file": ABS_PAPER})
+            braking.append(s)
+            # in one process: the same tick engine gives the same frames (bus.log byte for byte) and metrics as
+            # separate processes, at a third of the wall time (docs/reproduction.md "Run time")
+            braking.append({**s, "id": f"{fig}/{label}{PAPER_SUFFIX}", "abs_calibration_file": ABS_PAPER,
+                            "mil": True})
+    sc = braking + sc
     return {"campaign": {"name": "paper" + ("-quick" if quick else ""),
                          "description": "Paper section 4: Figs 8-11 (EMA bench and HIL braking runs)"},
             "defaults": {"mil": mil, "criteria": ["deadline_misses == 0", "frames_rejected == 0"]},
@@ -95,8 +100,7 @@ def run_paper(out: str | Path, workers: int | None = None, mil: bool = False, re
         except (OSError, ValueError, KeyError, IndexError) as exc:
             figures[name] = f"not drawn: {type(exc).__name__}: {exc}"
     (out / "table.md").write_text(table_md(metrics, summary, quick))
-    status = {r["id"]: r.get("status") for r in summary["scenarios"]}
-    summary["claims"] = claims.write(out, metrics, status, quick)
+    summary["claims"] = claims.write(out, {sid: d.relative_to(out).as_posix() for sid, d in dirs.items()}, quick)
     summary["figures"] = figures
     return summary
 
