@@ -29,6 +29,10 @@ def test_paper_campaign_is_the_papers_section_4():
     assert (v["fig9/no-fuzzy"]["ema"], v["fig9/fuzzy"]["ema"]) == ("pftsmc", "pftsmc-fuzzy")
     # the EMA claims rest on the paper's gains: each is also run with calibration/ema-paper.toml
     from tools.campaign.spec import abs_calibration, ema_calibration
+    # the paper's figures' runs on the real multi-process bench, the further runs in one process (same frames)
+    figure_runs = {f"{f}/{r}" for f, rs in (("fig8", ("pid", "proposed")), ("fig9", ("no-fuzzy", "fuzzy")),
+                                            ("fig10", ("pid", "proposed")), ("fig11", ("pid", "proposed"))) for r in rs}
+    assert {sid for sid in v if v[sid]["mil"] is False} == figure_runs
     for sid in v:
         paper = sid.endswith("-paper-gains")
         assert (v[sid]["ema_calibration"].get("base") == "paper") == paper
@@ -44,9 +48,6 @@ def test_paper_campaign_is_the_papers_section_4():
             assert pid["runway"] == pro["runway"] == runway and pid["speed"] == pro["speed"] == 72.0
             assert pid["duration"] is None                                 # to standstill
             assert (pid["abs"], pro["abs"]) == ("pid", "blf")
-            # the default calibration on the real multi-process bench; the paper's in one process (the same
-            # frames byte for byte, a third of the wall time)
-            assert pid["mil"] is pro["mil"] is bool(sfx)
             assert pid["ema"] == pro["ema"] == "pftsmc-fuzzy" and pro["ema_calibration"] == {}
             # the paper's laws: Eq 17 unscheduled and a fixed-gain PID; the default schedules both
             cal = abs_calibration(pro)

@@ -41,16 +41,21 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
     sc = []
     fig8 = {"mode": "ema-bench", "signal": "sine", "freq": 2.0, "low": 70.0, "high": 150.0, "duration": ema_dur}
     fig9 = {"mode": "ema-bench", "signal": "triangle", "freq": 2.0, "low": 20.0, "high": 100.0, "duration": ema_dur}
-    paper_gains = {"ema_calibration": {"base": "paper"}}
+    # The paper's figures' runs (default calibration) on the real bench, as separate processes; the further runs
+    # the table and the claims need (paper gains and calibration, discrete PID, switching-dominated) in one
+    # process: the same tick engine gives the same frames and traces (bus.log, plant.csv byte for byte) at a
+    # third of the wall time (docs/reproduction.md "Run time")
+    extra = {"mil": True}
+    paper_gains = {"ema_calibration": {"base": "paper"}, **extra}
     # Eq 38's gains are the same in both calibrations: one "pid" run
     for variant, label in (("pid", "pid"), ("pid-discrete", "pid-discrete"), ("pftsmc-fuzzy", "proposed")):
-        sc.append({"id": f"fig8/{label}", **fig8, "ema": variant})
+        sc.append({"id": f"fig8/{label}", **fig8, "ema": variant, **(extra if variant == "pid-discrete" else {})})
     for variant, label in (("pid-discrete", "pid-discrete"), ("pftsmc-fuzzy", "proposed")):
         sc.append({"id": f"fig8/{label}-paper-gains", **fig8, "ema": variant, **paper_gains})
     for variant, label in (("pftsmc", "no-fuzzy"), ("pftsmc-fuzzy", "fuzzy")):
         sc.append({"id": f"fig9/{label}", **fig9, "ema": variant})
         sc.append({"id": f"fig9/{label}-paper-gains", **fig9, "ema": variant, **paper_gains})
-        sc.append({"id": f"fig9/{label}-switching", **fig9, "ema": variant, **SWITCHING})
+        sc.append({"id": f"fig9/{label}-switching", **fig9, "ema": variant, **SWITCHING, **extra})
     braking = []
     for fig, runway in (("fig11", "icy"), ("fig10", "dry")):      # the longest runs first: 2 workers end together
         for variant, label in (("pid", "pid"), ("blf", "proposed")):
@@ -59,10 +64,7 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
             if variant == "blf":
                 s["criteria"] = ["max_slip_above_10ms < lambda_max"]
             braking.append(s)
-            # in one process: the same tick engine gives the same frames (bus.log byte for byte) and metrics as
-            # separate processes, at a third of the wall time (docs/reproduction.md "Run time")
-            braking.append({**s, "id": f"{fig}/{label}{PAPER_SUFFIX}", "abs_calibration_file": ABS_PAPER,
-                            "mil": True})
+            braking.append({**s, "id": f"{fig}/{label}{PAPER_SUFFIX}", "abs_calibration_file": ABS_PAPER, **extra})
     sc = braking + sc
     return {"campaign": {"name": "paper" + ("-quick" if quick else ""),
                          "description": "Paper section 4: Figs 8-11 (EMA bench and HIL braking runs)"},
