@@ -317,7 +317,8 @@ def table_md(m: dict, summary: dict, quick: bool) -> str:
                 ("distance_vs_ideal", "distance vs ideal", "maximum adhesion achieved"),
                 ("stop_time_s", "stopping time, s", "–"),
                 ("ideal_stop_time_s", "ideal stop time, s", "–"),
-                ("time_vs_ideal", "time vs ideal", "maximum adhesion achieved"),
+                ("time_vs_ideal", "time vs ideal (whole stop)", "maximum adhesion achieved"),
+                ("time_vs_ideal_active", "time vs ideal down to the ABS cut-out", "maximum adhesion achieved"),
                 ("pressure_rms_error_kg", "pressure tracking RMS, kg", "–"),
                 ("deadline_misses", "deadline misses", "–"),
                 ("bus_load_brake", "brake bus load", "–")):
