@@ -87,7 +87,8 @@ def test_paper_quick_writes_four_figures_and_table(tmp_path, capsys):
 def test_reproduction_doc_shows_the_figures():
     doc = (ROOT / "docs" / "reproduction.md").read_text()
     imgs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", doc)
-    assert sorted(Path(i).name for i in imgs) == ["fig10.png", "fig11.png", "fig8.png", "fig9.png"]
+    assert sorted(Path(i).name for i in imgs) == ["fig10-paper-calibration.png", "fig10.png",
+                                                  "fig11-paper-calibration.png", "fig11.png", "fig8.png", "fig9.png"]
     for i in imgs:
         assert (ROOT / "docs" / i).exists(), i
     assert re.search(r"\*\*\d+ s \([\d.]+ min\)\*\*", doc)      # the documented run time
@@ -280,3 +281,16 @@ def test_paper_writes_claims_from_the_run_folders(tmp_path, monkeypatch):
     again = {r["id"]: r for r in cl.write(out, {r["scenarios"][i]: d for r in rows for i, d in enumerate(r["runs"])})}
     assert again["blf-slip-below-lambda-max-dry"]["verdict"] == "does not hold"
     assert again["blf-slip-below-lambda-max-dry"]["runs"] == []
+
+
+def test_reproduction_doc_shows_the_claims_table_of_a_run():
+    """docs/reproduction.md's claims table is claims.md of the stored run's claims.json, whose verdicts follow from
+    the values it carries (no hand-edited verdict)."""
+    stored = json.loads((ROOT / "docs" / "reports" / "paper-claims.json").read_text())
+    again = cl.evaluate(cl.metrics_of(stored))
+    assert [(c["id"], c["verdict"], c["ours"]) for c in again] == [(c["id"], c["verdict"], c["ours"]) for c in stored]
+    assert {c["id"].split("/")[0] for c in stored} == set(cl.CLAIM_IDS)
+    doc = (ROOT / "docs" / "reproduction.md").read_text()
+    for line in cl.claims_md(stored).splitlines():
+        if line.startswith("| `"):
+            assert line in doc, line[:80]

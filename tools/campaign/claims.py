@@ -341,8 +341,8 @@ def claims_md(claims: list[dict], quick: bool = False) -> str:
         paper = ("–" if c["paper"] is None else f"{c['paper']:g}") + f" ({c['paper_note']})"
         evidence = "<br>".join(f"{MARK[o['holds']]} {o['case']} ({', '.join(f'`{r}`' for r in o['scenarios'])}): "
                                f"{o['evidence']}" for o in c["cases"])
-        rows.append(f"| `{c['id']}` | {c['claim']} | {c['metric']} | {ours} | {paper} | **{c['verdict']}** | "
-                    f"{evidence} |")
+        cells = (f"`{c['id']}`", c["claim"], c["metric"], ours, paper, f"**{c['verdict']}**", evidence)
+        rows.append("| " + " | ".join(t.replace("|", "\\|") for t in cells) + " |")
     folders = dict(kv for c in claims for o in c["cases"] for kv in zip(o["scenarios"], o["runs"])
                    if len(o["scenarios"]) == len(o["runs"]))
     if folders:
