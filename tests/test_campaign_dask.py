@@ -29,7 +29,7 @@ CAMPAIGN = """
     id = "ema-mil"
     mil = true
     mode = "ema-bench"
-    duration = 0.5
+    duration = 1.0
 """
 
 

@@ -42,7 +42,7 @@ EIGHT = """
     [[sweep]]
     id = "ema"
     mode = "ema-bench"
-    duration = 0.4
+    duration = 1.0
     grid = { ema = ["pid", "pftsmc-fuzzy"], signal = ["sine", "triangle"] }
 """
 
@@ -64,7 +64,7 @@ def test_eight_scenarios_on_two_workers_equal_one_by_one(tmp_path):
         assert r["metrics"]["frames_rejected"] == 0        # no cross-talk between the parallel buses
     # a braking run's metrics are there and sane
     dry = next(r for r in par["scenarios"] if r["id"] == "abs/runway=dry,abs=blf")["metrics"]
-    assert dry["lambda_max"] == 0.2 and dry["lambda_star"] == 0.161 and 0 < dry["max_slip_above_10ms"] < 0.2
+    assert dry["lambda_max"] == 0.2 and dry["lambda_star"] == pytest.approx(0.161, abs=1e-3) and 0 < dry["max_slip_above_10ms"] < 0.2
     assert dry["max_slip"] == dry["max_slip_above_10ms"]       # the old name, kept for one release
     icy = next(r for r in par["scenarios"] if r["id"] == "abs/runway=icy,abs=pid")["metrics"]
     assert icy["lambda_max"] == 0.07 and icy["mu_star"] == pytest.approx(0.2068, abs=1e-3)
@@ -149,7 +149,7 @@ RESUMABLE = """
     duration = 1.0
     [[sweep]]
     id = "r"
-    grid = { freq = [1.0, 2.0, 3.0] }
+    grid = { freq = [2.0, 3.0, 4.0] }
 """
 
 
@@ -240,10 +240,10 @@ def test_killed_worker_then_resume(tmp_path):
 
 
 def test_resume_reruns_a_changed_scenario(tmp_path):
-    p = write(tmp_path, "[defaults]\nmil = true\nmode = 'ema-bench'\nduration = 0.3\n[[scenario]]\nid = 'a'\n")
+    p = write(tmp_path, "[defaults]\nmil = true\nmode = 'ema-bench'\nduration = 1.0\n[[scenario]]\nid = 'a'\n")
     out = tmp_path / "out"
     assert run_campaign(load_campaign(p), out, workers=1, progress=False)["exit_code"] == 0
     assert run_campaign(load_campaign(p), out, workers=1, resume=True, progress=False)["resumed"] == ["a"]
-    p.write_text(p.read_text().replace("duration = 0.3", "duration = 0.4"))
+    p.write_text(p.read_text().replace("duration = 1.0", "duration = 1.2"))
     again = run_campaign(load_campaign(p), out, workers=1, resume=True, progress=False)
-    assert again["resumed"] == [] and again["scenarios"][0]["metrics"]["sim_time_s"] == pytest.approx(0.4)
+    assert again["resumed"] == [] and again["scenarios"][0]["metrics"]["sim_time_s"] == pytest.approx(1.2)

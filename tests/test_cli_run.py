@@ -137,8 +137,7 @@ def test_frame_counts_in_summary_add_up_with_the_bus_log(run_a):
     # the bus lost nothing: the plant heard every frame the controllers sent
     assert nodes["plant"]["frames_rx"] == nodes["abs"]["frames_tx"] + nodes["ema"]["frames_tx"]
     assert len(log) == nodes["plant"]["frames_tx"] + nodes["plant"]["frames_rx"]
-    own = {"abs": {DB[n].frame_id for n in ("PRESSURE_CMD", "ABS_STATUS")},
-           "ema": {DB[n].frame_id for n in ("MOTOR_CMD", "EMA_STATUS")}}
+    own = {node: {c.frame_id for c in DB.sent_by(node.upper())} for node in ("abs", "ema")}
     heard = {"abs": [m for m in log if m.channel == "brake" and m.arbitration_id not in own["abs"]],
              "ema": [m for m in log if m.arbitration_id not in own["ema"]]}
     for node in ("abs", "ema"):
