@@ -389,6 +389,10 @@ class RxValidator:
             return
         due = (tick - entry.base_tick) // entry.cycle_ticks      # windows before this one are complete
         gap = due - entry.next_window
+        if gap == 1 and entry.ok_mask & 1 and not entry.errors and entry.state == E2E_VALID:
+            entry.ok_mask >>= 1                                   # the usual cycle: one good window, no change
+            entry.next_window = due
+            return
         if gap > cfg.window + cfg.recovery:                       # long silence: everything was an error
             jump = gap - cfg.window
             entry.next_window += jump

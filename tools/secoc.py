@@ -41,6 +41,7 @@ FV_TRUNC_BITS = 8
 FV_BITS = 32
 DEFAULT_WINDOW_TICKS = 64     # acceptance window of the freshness value, base ticks (64 ms)
 SECOC_REASONS = ("mac", "replay", "freshness", "unauthenticated")
+RECENT_MACS = 64              # MACs an Authenticator remembers (a few ticks of every sender)
 
 
 def load_keys(path: str | Path | None) -> dict[str, bytes]:
@@ -101,18 +102,41 @@ def compute_mac(key: bytes, data_id: int, authentic: bytes, fv: int) -> int:
 
 class Authenticator:
     """The truncated AES-CMAC of one secured PDU: key schedule and data ID prefix done once, a copy of the
-    keyed context per MAC (several times cheaper than a new context)."""
+    keyed context per MAC (several times cheaper than a new context). The MAC is a pure function of the
+    message, so the last few are remembered: in one process (MIL) the receiver's verification of a frame
+    finds the value its sender computed, instead of running AES again (one instance per key and data ID,
+    `authenticator`)."""
 
-    __slots__ = ("_base", "_prefix")
+    __slots__ = ("_base", "_prefix", "_recent")
 
     def __init__(self, key: bytes, data_id: int) -> None:
         self._base = cmac.CMAC(algorithms.AES(key))
         self._prefix = (data_id & 0xFFFF).to_bytes(2, "big")
+        self._recent: dict[bytes, int] = {}
 
     def __call__(self, authentic: bytes, fv: int) -> int:
-        c = self._base.copy()
-        c.update(self._prefix + authentic + (fv & 0xFFFFFFFF).to_bytes(4, "big"))
-        return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
+        msg = self._prefix + authentic + (fv & 0xFFFFFFFF).to_bytes(4, "big")
+        recent = self._recent
+        mac = recent.get(msg)
+        if mac is None:
+            c = self._base.copy()
+            c.update(msg)
+            mac = int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
+            if len(recent) >= RECENT_MACS:
+                recent.clear()
+            recent[msg] = mac
+        return mac
+
+
+_AUTHENTICATORS: dict[tuple[bytes, int], Authenticator] = {}
+
+
+def authenticator(key: bytes, data_id: int) -> Authenticator:
+    """The one Authenticator of this process for a key and data ID (senders and receivers share it)."""
+    auth = _AUTHENTICATORS.get((key, data_id))
+    if auth is None:
+        auth = _AUTHENTICATORS[(key, data_id)] = Authenticator(key, data_id)
+    return auth
 
 
 def _place(pdu: SecuredPdu, data: bytes, fv: int, mac: int) -> bytes:
@@ -139,7 +163,7 @@ class SecocTx:
         if missing:
             raise UserError(f"SecOC: no key for {', '.join(missing)} in the key file: add it under [keys]")
         self.keys = {n: keys[n] for n in self.pdus}
-        self.macs = {n: Authenticator(keys[n], p.authentic.data_id) for n, p in self.pdus.items()}
+        self.macs = {n: authenticator(keys[n], p.authentic.data_id) for n, p in self.pdus.items()}
         self.fv = {n: -1 for n in self.pdus}
         self.by_carrier = {p.carrier.name: p for p in self.pdus.values()}
 
@@ -173,7 +197,7 @@ class SecocRx:
         if missing:
             raise UserError(f"SecOC: no key for {', '.join(missing)} in the key file: add it under [keys]")
         self.keys = {n: keys[n] for n in self.pdus}
-        self.macs = {n: Authenticator(keys[n], p.authentic.data_id) for n, p in self.pdus.items()}
+        self.macs = {n: authenticator(keys[n], p.authentic.data_id) for n, p in self.pdus.items()}
         self.window = window
         self.last_fv: dict[str, int | None] = {n: None for n in self.pdus}
         self.by_carrier = {p.carrier.frame_id: p for p in self.pdus.values()}

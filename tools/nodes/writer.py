@@ -47,10 +47,10 @@ class RecorderPipe:
         self._items: list = []
         self._ticks = 0
         self._results: dict | None = None
+        # No waiting for the writer's start (its imports take a few hundred ms, beside the loop's own start):
+        # what the loop sends waits in the pipe; a writer that could not start is reported by the first write
+        # that finds the pipe closed, or at the end.
         self._queue(pickle.dumps(spec))
-        ready = self.proc.stdout.readline()       # the writer has imported what it needs
-        if ready.strip() != b"ready":
-            raise UserError(f"the bench recorder process did not start: {self._stderr()}")
 
     def _queue(self, payload: bytes) -> None:
         self._spill += _LEN.pack(len(payload)) + payload
@@ -96,11 +96,13 @@ class RecorderPipe:
             self.proc.stdin.close()
         except (BrokenPipeError, OSError, UserError):
             pass
-        out = self.proc.stdout.read()
+        out = self.proc.stdout.read().decode().strip().splitlines()
         code = self.proc.wait()
+        if not out or out[0] != "ready":
+            raise UserError(f"the bench recorder process did not start: {self._stderr()}")
         if code != 0:
             raise UserError(f"the bench recorder process failed (exit {code}): {self._stderr()}")
-        self._results = json.loads(out.decode().strip().splitlines()[-1])
+        self._results = json.loads(out[-1])
 
     def _stderr(self) -> str:
         try:
