@@ -194,7 +194,7 @@ class LoadMeter:
     group of its (bus, id, length, kind) and the groups are evaluated in batches with numpy (`_bits_of_group`).
     Span per bus: first to last timestamp + 1 base tick."""
 
-    BATCH_FRAMES = 50_000
+    BATCH_FRAMES = 10_000          # frames held before a vectorised count: ~0.5 MiB (50,000 held 2.4 MiB)
 
     def __init__(self) -> None:
         self.per: dict[str, dict] = {}
