@@ -225,6 +225,7 @@ REJECT_REASONS = ("unknown_id", "dlc", "crc", "counter_repeated", "counter_skipp
                   "mac", "replay", "freshness", "unauthenticated")
 
 E2E_INIT, E2E_VALID, E2E_INVALID = "INIT", "VALID", "INVALID"
+E2E_SPARE_FRAMES = 1       # good frames a receiver may hold beyond the open E2E window (jitter across a boundary)
 
 
 @dataclass(frozen=True)
@@ -271,7 +272,7 @@ class MessageRx:
     state: str = E2E_INIT
     base_tick: int | None = None
     next_window: int = 0                                # the oldest E2E window (message cycle) not yet closed
-    ok_mask: int = 0                                    # bit i: window next_window + i had a good frame
+    credit: int = 0                                     # good frames not yet counted for a closed window
     errors: int = 0                                     # bit i: the i-th newest closed window was an error
     ok_run: int = 0
     transitions: list = field(default_factory=list)     # (tick, new state)
@@ -338,9 +339,12 @@ class RxValidator:
             entry.next_window = 0
             entry.state = E2E_VALID
             entry.transitions.append((tick, E2E_VALID))
-        ahead = (tick - entry.base_tick) // entry.cycle_ticks - entry.next_window
-        if ahead >= 0:
-            entry.ok_mask |= 1 << ahead
+        # A good frame counts for the oldest open window, with one frame of spare: a frame that jitters across
+        # a window boundary (real time: sender and receiver on their own timers) fills the window it was sent
+        # for, not an error beside a window with two; a burst after a stall fills the windows it stands for.
+        # Losses still count: a lost or refused frame adds nothing, and no frame counts for a window after its own.
+        if entry.credit <= (tick - entry.base_tick) // entry.cycle_ticks - entry.next_window + E2E_SPARE_FRAMES:
+            entry.credit += 1
 
     def accept(self, frame: Frame, tick: int) -> MessageRx | None:
         """Check one frame; store its raw values if good. Returns the message state if accepted."""
@@ -389,18 +393,19 @@ class RxValidator:
             return
         due = (tick - entry.base_tick) // entry.cycle_ticks      # windows before this one are complete
         gap = due - entry.next_window
-        if gap == 1 and entry.ok_mask & 1 and not entry.errors and entry.state == E2E_VALID:
-            entry.ok_mask >>= 1                                   # the usual cycle: one good window, no change
+        if gap == 1 and entry.credit and not entry.errors and entry.state == E2E_VALID:
+            entry.credit -= 1                                     # the usual cycle: one good window, no change
             entry.next_window = due
             return
         if gap > cfg.window + cfg.recovery:                       # long silence: everything was an error
             jump = gap - cfg.window
             entry.next_window += jump
-            entry.ok_mask >>= jump
+            entry.credit = 0
         recent = (1 << cfg.window) - 1
         while entry.next_window < due:
-            ok = entry.ok_mask & 1
-            entry.ok_mask >>= 1
+            ok = entry.credit > 0
+            if ok:
+                entry.credit -= 1
             entry.next_window += 1
             entry.errors = ((entry.errors << 1) | (not ok)) & recent
             if entry.state == E2E_VALID:

@@ -140,7 +140,12 @@ class ControllerNode(BusNode):
             self.bad_tick_frames += 1
             return NOTHING
         tick, stop = record_tick(self, frame, bus)
-        if not self.lockstep or tick is None:
+        if not self.lockstep:
+            heard = self.last_tick_on_bus[bus]
+            if heard > self.current_tick:
+                self.current_tick = heard          # real time: frames from now on are stamped with the plant's tick
+            return NOTHING
+        if tick is None:
             return NOTHING
         self.last_fired = tick
         out = self.on_tick(tick)
@@ -163,7 +168,11 @@ class ControllerNode(BusNode):
                 if at <= tick and self.first_tick_seen < at:
                     self.node_faults = []
                     raise PlannedFault(f["type"], tick, index)
-        self.current_tick = tick
+        # Message ages count in the bench's time: the tick being run (lockstep) or, in real time, the plant's
+        # latest tick heard (as the SecOC freshness does). A host stall that stops every process (a VM's
+        # scheduler) then ages nothing; a node that falls silent while the plant runs on ages as it should.
+        now = self.current_tick = tick if self.lockstep or not self.last_tick_on_bus \
+            else max(self.last_tick_on_bus.values())
         if tick % self.period_ticks == 0:
             validator = self.validator
             e2e = validator.e2e is not None
@@ -174,12 +183,12 @@ class ControllerNode(BusNode):
                     valid[name] = False
                     continue
                 if e2e:
-                    if (tick - entry.base_tick) // entry.cycle_ticks > entry.next_window:
-                        validator.run_state_machine(entry, tick)
+                    if (now - entry.base_tick) // entry.cycle_ticks > entry.next_window:
+                        validator.run_state_machine(entry, now)
                     if entry.state != E2E_VALID:
                         valid[name] = False
                         continue
-                valid[name] = tick - last <= entry.window_ticks
+                valid[name] = now - last <= entry.window_ticks
             self.state, outputs = self.controller.step(self.state, self._inputs)
             self.outputs.update(outputs)
             self.ticks_run += 1
