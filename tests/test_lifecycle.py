@@ -72,3 +72,18 @@ def test_sighup_of_the_launcher_stops_the_run_cleanly(tmp_path, stub_controllers
     assert not _alive(children)
     assert not list(tmp.iterdir())
     assert b"Traceback" not in proc.stderr.read()
+
+
+@pytest.mark.hil
+@pytest.mark.skipif(sys.version_info < (3, 11), reason="PYTHONSAFEPATH needs Python 3.11")
+def test_a_tools_folder_in_the_working_folder_is_not_imported_by_the_children(tmp_path):
+    """Nodes, the recorder and campaign workers are `python -m tools...` children: they must import this
+    installation, not a user's own `tools` package in the folder the command was run from."""
+    (tmp_path / "tools").mkdir()
+    (tmp_path / "tools" / "__init__.py").write_text('raise SystemExit("the working folder\'s tools was imported")\n')
+    launcher = [sys.executable, "-c", "import sys; sys.path.pop(0); from tools.cli import main; sys.exit(main())"]
+    for extra in ([], ["--mil"]):
+        r = subprocess.run([*launcher, "run", "--duration", "0.2", "--out", str(tmp_path / f"r{len(extra)}"), *extra],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert (tmp_path / f"r{len(extra)}" / "bus.log").stat().st_size > 0

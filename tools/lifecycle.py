@@ -18,8 +18,10 @@ _PR_SET_PDEATHSIG = 1
 
 
 def child_env(env: dict | None = None) -> dict:
-    """The environment of a child of this process: `env` (default ours) naming this process as the parent."""
-    return {**(os.environ if env is None else env), PARENT_ENV: str(os.getpid())}
+    """The environment of a child of this process: `env` (default ours) naming this process as the parent.
+    Children are started as `python -m tools...`, which puts the working folder first on sys.path: a user's
+    own `tools` folder there would be imported instead of ours. PYTHONSAFEPATH (Python 3.11+) leaves it out."""
+    return {**(os.environ if env is None else env), PARENT_ENV: str(os.getpid()), "PYTHONSAFEPATH": "1"}
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:

@@ -187,7 +187,8 @@ def dask_task(scenario: dict, out_root: str) -> dict:
     task.write_text(json.dumps({"scenario": sc.to_dict(), "out": str(out_root)}, default=str))
     with open(run_dir / "worker.log", "w") as log:
         proc = subprocess.run([sys.executable, "-m", "tools.campaign.worker", str(task)],
-                              stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                              stdout=log, stderr=subprocess.STDOUT,
+                              env=child_env({**os.environ, "PYTHONUNBUFFERED": "1"}))
     try:
         block = json.loads((run_dir / "summary.json").read_text()).get("campaign")
         if isinstance(block, dict) and block.get("complete"):

@@ -18,6 +18,7 @@ import subprocess
 import sys
 
 from tools.errors import UserError
+from tools.lifecycle import child_env
 from tools.frames import Frame
 
 BATCH_TICKS = 50
@@ -34,6 +35,7 @@ class RecorderPipe:
     def __init__(self, spec: dict) -> None:
         self.proc = subprocess.Popen([sys.executable, "-m", "tools.nodes.writer"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_lower_priority,
+                                     env=child_env(),
                                      bufsize=0)
         self._fd = self.proc.stdin.fileno()
         try:
