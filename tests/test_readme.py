@@ -49,7 +49,7 @@ OUTPUTS: dict[str, tuple[list[str], list[str]]] = {
     "abs-hil paper --out runs/paper": (
         ["runs/paper/fig8.png", "runs/paper/fig9.png", "runs/paper/fig10.png", "runs/paper/fig11.png",
          "runs/paper/table.md", "runs/faults/report.md", "runs/faults/junit.xml", "runs/fuzz/bus.log"],
-        ["paper: 13 runs", "campaign faults", "-> OK"]),
+        ["paper: 19 runs", "campaign faults", "-> OK"]),
     "python benchmarks/bench_plant.py": ([], ["steps/s", "ticks/s"]),
 }
 NOT_RUN = {

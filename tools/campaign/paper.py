@@ -72,7 +72,7 @@ def paper_campaign_data(quick: bool = False, mil: bool = False) -> dict:
             "scenario": sc}
 
 
-def run_paper(out: str | Path, workers: int | None = None, mil: bool = False, resume: bool = False,
+def run_paper(out: str | Path, workers: int | None = None, mil: bool = True, resume: bool = False,
               quick: bool = False, scheduler=None, progress: bool = True, recompute: bool = False) -> dict:
     from tools.campaign import tomlw
     from tools.campaign.runner import run_campaign

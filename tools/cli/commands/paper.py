@@ -16,7 +16,11 @@ def add_subparser(subparsers) -> None:
                     "fails (the proposed ABS must keep max_slip_above_10ms < lambda_max).")
     parser.add_argument("--out", default="runs/paper", help="output folder (default runs/paper)")
     parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: the cores)")
-    parser.add_argument("--mil", action="store_true", help="every run in one process (model in the loop)")
+    parser.add_argument("--mil", action="store_true",
+                        help="every run in one process (model in the loop; the default since the runs' frames "
+                             "are byte-identical either way)")
+    parser.add_argument("--processes", action="store_true",
+                        help="the eight figure runs as separate processes over the default bus (slower)")
     parser.add_argument("--resume", action="store_true", help="keep finished runs of a previous --out")
     parser.add_argument("--recompute", action="store_true",
                         help="keep finished runs of --out, recompute their metrics, redraw figures and table")
@@ -32,13 +36,15 @@ def run(args) -> int:
     from tools.campaign.paper import run_paper
     from tools.progress import require_module, resume_hint, writable_folder
 
+    if args.mil and args.processes:
+        raise UserError("--mil and --processes: give one of them (the default is --mil)")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: give 1 or more")
     require_module("matplotlib", "the paper's figures")
     writable_folder(args.out)
     t0 = time.monotonic()
     with resume_hint(f"abs-hil paper --out {args.out} --resume", args.debug):
-        summary = run_paper(args.out, workers=args.workers, mil=args.mil, resume=args.resume, quick=args.quick,
+        summary = run_paper(args.out, workers=args.workers, mil=not args.processes, resume=args.resume, quick=args.quick,
                             scheduler=args.scheduler, progress=not (args.no_progress or args.quiet),
                             recompute=args.recompute)
     c = summary["counts"]
