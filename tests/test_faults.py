@@ -181,3 +181,22 @@ def test_run_refuses_node_faults_in_mil_in_one_line(tmp_path, capsys):
         assert main([cmd, "--mil", "--faults", str(faults), "--out", str(tmp_path / "out")]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "need the nodes as separate processes" in err, err
+
+
+def test_a_restarted_node_boots_for_a_fixed_simulated_time_the_plant_does_not_wait_through():
+    """The outage a restart causes is boot_ms of simulated time, whatever the OS takes to start the process."""
+    from tools.mil import build_nodes, inprocess_buses
+    from tools.nodes.build import InProcess
+    from tools.scenario import RunConfig
+
+    (f,) = parse_faults([{"type": "restart", "node": "ema", "start": 0.5}])
+    assert f["boot_ms"] == 50.0
+    with pytest.raises(UserError, match="boot_ms"):
+        parse_faults([{"type": "kill", "node": "ema", "boot_ms": 10}])
+    with pytest.raises(UserError, match="boot_ms"):
+        parse_faults([{"type": "restart", "node": "ema", "boot_ms": -1}])
+    cfg = RunConfig(out="unused", duration=1.0, faults=[f])
+    cfg.buses = inprocess_buses()
+    plant, _ = build_nodes(cfg, DB, InProcess(write_files=False))
+    due_ema = lambda tick: [n for n in plant.missing(tick) if plant.sender_of[n] == "ema"]   # noqa: E731
+    assert due_ema(498) and not due_ema(500) and not due_ema(548) and due_ema(550)

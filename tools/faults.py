@@ -7,7 +7,7 @@ simulated seconds (``end`` omitted: to the end of the run); probabilistic ones t
 | type | where | fields |
 |---|---|---|
 | drop, delay, duplicate, reorder, corrupt | `FaultInjector` on the sending node's outgoing frames | message, probability, delay_ms (delay), bits (corrupt) |
-| kill, stop, restart | the node process itself at the tick (kill: SIGKILL; stop: exit 0 without answering; restart: exit, the fault runner starts it again) | node |
+| kill, stop, restart | the node process itself at the tick (kill: SIGKILL; stop: exit 0 without answering; restart: exit, the fault runner starts it again, silent for boot_ms = 50 ms of simulated time) | node, boot_ms (restart) |
 | stuck, noise, offset, dropout | `SensorFaults` in the plant node, before encoding (plant.csv keeps the truth) | sensor (wheel_speed, aircraft_speed, pressure, motor_current, weight_on_wheels), wheel, value / std |
 | supply_sag | plant hook: the motor drive's supply voltage | factor (0..1) |
 | mu_jump | the runway's segments (`dry,400:icy`) | at_m, to |
@@ -33,12 +33,16 @@ SENSORS = {"wheel_speed": ("WHEEL_SPEED", ("Omega1", "Omega2")), "aircraft_speed
            "pressure": ("MOTOR_FB", ("PressureSensor",)), "motor_current": ("MOTOR_FB", ("MotorCurrent",)),
            "weight_on_wheels": ("AIRCRAFT_SPEED", ("WeightOnWheels",))}
 NODES = ("abs", "ema", "plant", "siggen")
+# A restarted node is silent for this long in simulated time (an ECU's boot). In lockstep the plant keeps time
+# meanwhile instead of waiting for the new process, so the outage the others see does not depend on how long
+# the operating system takes to start it.
+RESTART_BOOT_MS = 50.0
 DT = 0.001
 
 _FIELDS = {
     "common": {"type", "start", "end", "probability", "description", "seed"},
     "frame": {"message", "delay_ms", "bits"},
-    "node": {"node"},
+    "node": {"node", "boot_ms"},
     "sensor": {"sensor", "wheel", "value", "std"},
     "supply_sag": {"factor"},
     "mu_jump": {"at_m", "to"},
@@ -98,6 +102,12 @@ def parse_faults(items, where: str = "faults") -> list[dict]:
             raise UserError(f"{w}: delay needs delay_ms > 0")
         if group == "node" and f.get("node") not in NODES[:2]:
             raise UserError(f"{w}: node = {f.get('node')!r}: give abs or ema")
+        if kind == "restart":
+            boot = f.setdefault("boot_ms", RESTART_BOOT_MS)
+            if isinstance(boot, bool) or not isinstance(boot, (int, float)) or not 0 <= boot <= 10_000:
+                raise UserError(f"{w}: boot_ms = {boot!r}: give the restarted node's boot time, 0..10000 ms")
+        elif "boot_ms" in f:
+            raise UserError(f"{w}: boot_ms is for restart faults only")
         if group == "sensor":
             if f.get("sensor") not in SENSORS:
                 raise UserError(f"{w}: sensor = {f.get('sensor')!r}: use one of {', '.join(SENSORS)}")

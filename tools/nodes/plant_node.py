@@ -33,7 +33,7 @@ class PlantNode:
                  duration: float | None = None, max_duration: float = 120.0, faults: list | None = None,
                  seed: int = 0, secoc_keys: dict | None = None, linger_s: float = 0.0,
                  actuator: str = "ema") -> None:
-        from tools.faults import FaultInjector, SensorFaults
+        from tools.faults import FaultInjector, SensorFaults, tick_of
 
         self.db = db
         self.plant = plant
@@ -76,6 +76,9 @@ class PlantNode:
         self.injector = FaultInjector(self.faults, "plant", {c.frame_id: c.name for c in self.sensor_tx}, seed)
         self.sensor_faults = SensorFaults(self.faults, seed)
         self.supply_faults = [f for f in self.faults if f["type"] == "supply_sag"]
+        # restarted nodes booting: (node, first tick, end tick) not waited for (tools/faults.py RESTART_BOOT_MS)
+        self._booting = [(f["node"], tick_of(f["start"]), tick_of(f["start"] + f.get("boot_ms", 0.0) / 1000.0))
+                         for f in self.faults if f["type"] == "restart"]
         self.u_supply_nominal = getattr(getattr(plant, "cfg", None), "U_supply", None)
         self.linger_s = linger_s
         self.recorder = recorder
@@ -191,6 +194,8 @@ class PlantNode:
 
     def missing(self, tick: int) -> list[str]:
         arrived, lost = self.arrived, self.lost_nodes
+        if self._booting:
+            lost = lost | {node for node, first, end in self._booting if first <= tick < end}
         return [name for fid, name, sender in self._due[tick % len(self._due)]
                 if fid not in arrived and sender not in lost]
 
