@@ -14,6 +14,7 @@ Everything else in the project sees `tools.frames.Frame` tuples, never `can.Mess
 """
 from __future__ import annotations
 
+import abc
 import errno
 import os
 import select
@@ -262,20 +263,23 @@ class BusPort:
             pass
 
 
-class Link:
+class Link(abc.ABC):
     """All buses of one node: `send(out)` with out = [(bus, id, data), ...] in order, `recv(timeout)` -> every
-    frame available now (waiting up to `timeout` for the first), in arrival order."""
+    frame available now (waiting up to `timeout` for the first), in arrival order. Two transports implement it:
+    `LocalLink` (the default bus) and `PortsLink` (any python-can interface)."""
 
     buses: tuple[str, ...]
     log_channels: dict[str, str]
     frames_tx = 0
     frames_rx = 0
 
+    @abc.abstractmethod
     def send(self, out, timestamp: float = 0.0) -> None:
-        raise NotImplementedError
+        """Send the frames in order."""
 
+    @abc.abstractmethod
     def recv(self, timeout: float) -> list[Frame]:
-        raise NotImplementedError
+        """Every frame available now, waiting up to `timeout` for the first."""
 
     def close(self) -> None:
         pass

@@ -161,15 +161,9 @@ def claim_out(out: Path, overwrite: bool) -> None:
 
 
 def prepare_out(out: Path) -> Path:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file: give a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise UserError(f"cannot write to --out {out}: {exc.strerror}; pick a writable folder") from exc
+    from tools.progress import writable_folder
+
+    writable_folder(str(out))
     for stale in list(out.glob("node-*.json")) + list(out.glob("node-*.stderr.log")) + [out / "summary.json"]:
         stale.unlink(missing_ok=True)
     return out

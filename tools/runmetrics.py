@@ -72,6 +72,7 @@ class BrakingMetrics:
         self._t_prev: float | None = None
         self.segments = [_Segment(s) for s in runway.segments]
         self._seg_x = [s.x_start for s in runway.segments]
+        self._seg_k = 0                   # the segment under the aircraft (x only grows: no search per row)
         self.ref, self.act, self.cmd = array("d"), array("d"), array("d")
         self.first_braking: int | None = None
         self.last_braking: int | None = None
@@ -82,10 +83,10 @@ class BrakingMetrics:
         self.cutout_x: float | None = None
 
     def _segment_at(self, x: float) -> "_Segment":
-        k = 0
-        for i, xs in enumerate(self._seg_x):
-            if x >= xs:
-                k = i
+        k, xs = self._seg_k, self._seg_x
+        while k + 1 < len(xs) and x >= xs[k + 1]:
+            k += 1
+        self._seg_k = k
         return self.segments[k]
 
     def add(self, row, p_cmd: float, i_cmd: float) -> None:

@@ -5,7 +5,7 @@
 
 A claim is checked in one or more *cases*: the same statement on the runs of one calibration, e.g. the
 paper's published laws or gains (the reproduction) and the default calibration (tuned for this plant and
-loop rate). Each case is a list of checks on named runs' metrics (`Below`, `AtLeast`, `Lower`); it holds
+loop rate). Each case is a list of checks on named runs' metrics (`Bound`, `Lower`); it holds
 when every check does. Where every case agrees the claim is one row, "holds" or "does not hold"; where
 they differ, one row per case: "holds with <its condition>" or "does not hold".
 
@@ -43,31 +43,20 @@ def _fmt(v) -> str:
 
 
 @dataclass(frozen=True)
-class Below:
-    """run's metric < bound (a number the paper gives, or a tolerance)."""
+class Bound:
+    """run's metric below `bound` (a number the paper gives, or a tolerance), or at least it with at_least=True."""
     run: str
     metric: str
     bound: float
+    at_least: bool = False
 
     def evaluate(self, m: dict) -> tuple[bool | None, str]:
         v = (m.get(self.run) or {}).get(self.metric)
         if v is None:
             return None, f"{self.run}: no {self.metric}"
-        return v < self.bound, f"{self.metric} {_fmt(v)} {'<' if v < self.bound else '>='} {self.bound:g}"
-
-
-@dataclass(frozen=True)
-class AtLeast:
-    """run's metric >= bound."""
-    run: str
-    metric: str
-    bound: float
-
-    def evaluate(self, m: dict) -> tuple[bool | None, str]:
-        v = (m.get(self.run) or {}).get(self.metric)
-        if v is None:
-            return None, f"{self.run}: no {self.metric}"
-        return v >= self.bound, f"{self.metric} {_fmt(v)} {'>=' if v >= self.bound else '<'} {self.bound:g}"
+        below = v < self.bound
+        ok = not below if self.at_least else below
+        return ok, f"{self.metric} {_fmt(v)} {'<' if below else '>='} {self.bound:g}"
 
 
 @dataclass(frozen=True)
@@ -148,7 +137,7 @@ def _blf_limit(fig: str, runway: str) -> Claim:
         paper=lam,
         paper_note=f"§4.{2 if runway == 'dry' else 3}: λmax = {lam:g} (λ* = {pv['lambda_star']:g}, "
                    f"μ* = {pv['mu_star']:g}), from 72 m/s; no measured slip",
-        cases=tuple(Case(label, cond, (Below(run, "max_slip_active", lam),),
+        cases=tuple(Case(label, cond, (Bound(run, "max_slip_active", lam),),
                          ((run, "max_slip_above_10ms"), (run, "time_above_lambda_max_active_s")))
                     for label, cond, run in (("paper calibration", PAPER_BLF, paper_run),
                                              ("default calibration", DEFAULT_BLF, default_run))))
@@ -173,7 +162,7 @@ def _stop(fig: str, runway: str, what: str) -> Claim:
         claim=f"The ABS achieves the maximum adhesive coefficient: it stops about as {'short' if what == 'distance' else 'fast'} "
               f"as the ideal stop, {runway} runway (§5, Fig {fig[3:]})",
         metric=metric, paper=None, paper_note=STOP_NOTE,
-        cases=tuple(Case(label, cond, (Below(run, key, STOP_TOLERANCE),), tuple((run, k) for k in show))
+        cases=tuple(Case(label, cond, (Bound(run, key, STOP_TOLERANCE),), tuple((run, k) for k in show))
                     for label, cond, run in (("paper calibration", PAPER_BLF, paper_run),
                                              ("default calibration", DEFAULT_BLF, default_run))))
 
@@ -214,7 +203,7 @@ CLAIMS: tuple[Claim, ...] = (
           metric=f"max_slip_active >= 0.07, slip {ABS_RANGE}; max_slip_above_10ms (v > 10 m/s) shown",
           paper=PAPER["icy"]["lambda_max"],
           paper_note="§4.3: λmax = 0.07; the paper gives no ABS PID gains and no measured slip",
-          cases=tuple(Case(label, cond, (AtLeast(run, "max_slip_active", PAPER["icy"]["lambda_max"]),),
+          cases=tuple(Case(label, cond, (Bound(run, "max_slip_active", PAPER["icy"]["lambda_max"], at_least=True),),
                            ((run, "max_slip_above_10ms"), (run, "time_above_lambda_max_active_s")))
                       for label, cond, run in (
                           ("paper calibration", "the paper's calibration (fixed-gain PID)", _abs("fig11", "pid")[0]),
