@@ -11,6 +11,10 @@ Protocol: the client sends ``ABSHIL2 <channel>[,<channel>...] <receive_own 0|1>\
 both sides exchange fixed-size records (`RECORD`) whose ``channel`` field is that id. The server reads only
 that field; it never looks inside frames.
 
+A lockstep run started by `abs-hil run` hosts the relay in the plant's own process (`BusRelay` with the
+plant's channels; tools.canbus.HostLink): the same socket, protocol and total order for every client (the
+controllers, an intruder, a user's sniffer), without a hop through a separate process twice per tick.
+
 This module does not import `can`; the python-can side is `tools.canbus.LocalBus`.
 """
 from __future__ import annotations
@@ -33,7 +37,7 @@ MAX_CHANNELS = 255
 class _Client:
     __slots__ = ("sock", "channels", "receive_own", "inbuf", "outbuf", "hello_done")
 
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket | None) -> None:
         self.sock = sock
         self.channels: frozenset[int] = frozenset()
         self.receive_own = False
@@ -42,14 +46,150 @@ class _Client:
         self.hello_done = False
 
 
+class BusRelay:
+    """The relay itself: the listening socket, its clients, one total frame order per channel.
+
+    Run alone by `serve` (the bus server process), or hosted inside a node's own process (`own` names the
+    channels it uses: the lockstep plant, tools.canbus.HostLink), which then takes part without a socket of its
+    own: `publish` relays its records to the clients, `step` returns the records the clients sent it."""
+
+    def __init__(self, path: str, own: tuple[str, ...] = ()) -> None:
+        self.path = path
+        self.listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.listener.bind(path)
+        self.listener.listen(64)
+        self.listener.setblocking(False)
+        self.poller = select.poll()
+        self.poller.register(self.listener, select.POLLIN)
+        self.clients: dict[int, _Client] = {}
+        self.channel_ids: dict[bytes, int] = {}
+        self.host: _Client | None = None
+        if own:
+            self.host = _Client(None)
+            self.host.channels = frozenset(_channel_id(self.channel_ids, n.encode()) for n in own)
+            self.host.hello_done = True
+        self._pending: set[_Client] = set()     # clients with records waiting in their outbuf
+
+    @property
+    def members(self) -> int:
+        """Clients past their hello."""
+        return sum(1 for c in self.clients.values() if c.hello_done)
+
+    def step(self, timeout_ms: int, flush: bool = True, watch_fd: int | None = None) -> bytes | None:
+        """One poll of up to `timeout_ms`: accept, read, relay. Returns the records addressed to the host (b"" if
+        none), or None if `watch_fd` became readable or hung up. With flush=False the clients' records wait in
+        their buffers until `flush_all` (or the host's next `publish`): one write per client per tick."""
+        try:
+            events = self.poller.poll(timeout_ms)
+        except InterruptedError:
+            return b""
+        size = RECORD.size
+        clients = self.clients
+        for fd, ev in events:
+            if fd == watch_fd:
+                return None
+            if fd == self.listener.fileno():
+                try:
+                    conn, _ = self.listener.accept()
+                except (BlockingIOError, InterruptedError):
+                    continue
+                conn.setblocking(False)
+                conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+                clients[conn.fileno()] = _Client(conn)
+                self.poller.register(conn, select.POLLIN)
+                continue
+            client = clients.get(fd)
+            if client is None:
+                continue
+            if ev & select.POLLOUT:
+                self._flush(client)
+            if not ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
+                continue
+            try:
+                data = client.sock.recv(1 << 16)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                data = b""
+            if not data:
+                self._drop(fd, client)
+                continue
+            if client.hello_done and not client.inbuf and len(data) % size == 0:
+                chunk = data                   # the usual case: whole records, no copy
+            else:
+                client.inbuf += data
+                if not client.hello_done and not _read_hello(client, self.channel_ids):
+                    if client.sock.fileno() < 0:      # a bad hello: the client was dropped
+                        self._drop(fd, client)
+                    continue
+                usable = len(client.inbuf) - len(client.inbuf) % size
+                if not usable:
+                    continue
+                chunk = bytes(client.inbuf[:usable])
+                del client.inbuf[:usable]
+            _relay(client, chunk, self._targets(), self._pending)
+        host = self.host
+        if host is not None:
+            self._pending.discard(host)
+        if flush:
+            self.flush_all()
+        if host is None or not host.outbuf:
+            return b""
+        out = bytes(host.outbuf)
+        host.outbuf.clear()
+        return out
+
+    @property
+    def pending(self) -> bool:
+        """Records wait in some client's buffer (step with flush=False)."""
+        return bool(self._pending)
+
+    def publish(self, chunk: bytes) -> None:
+        """The host's own records: to every client of their channels, now (with what was waiting for them)."""
+        _relay(self.host, chunk, self.clients.values(), self._pending)
+        self.flush_all()
+
+    def flush_all(self) -> None:
+        pending = self._pending
+        while pending:
+            self._flush(pending.pop())
+
+    def _targets(self):
+        if self.host is None:
+            return self.clients.values()
+        return [*self.clients.values(), self.host]
+
+    def _flush(self, client: _Client) -> None:
+        if client.sock is None:                   # the host: its records are returned by step
+            return
+        _flush(client, self.poller)
+
+    def _drop(self, fd: int, client: _Client) -> None:
+        try:
+            self.poller.unregister(fd)
+        except (KeyError, ValueError):
+            pass
+        if client.sock.fileno() >= 0:
+            client.sock.close()
+        self._pending.discard(client)
+        del self.clients[fd]
+
+    def close(self) -> None:
+        for client in self.clients.values():
+            client.sock.close()
+        self.clients.clear()
+        self.listener.close()
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+
+
 def serve(path: str, ready_fd: int | None = None, on_ready=None, parent_fd: int | None = None,
           ready_note: bytes = b"") -> None:
     """Serve until SIGTERM/SIGINT (or, with `parent_fd`, until that pipe's other end closes: the launcher
     died). Writes b'ready <note>\\n' to ready_fd (and calls on_ready) once listening."""
-    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    listener.bind(path)
-    listener.listen(64)
-    listener.setblocking(False)
+    relay = BusRelay(path)
     stop = False
 
     def _stop(_signum, _frame):
@@ -63,80 +203,17 @@ def serve(path: str, ready_fd: int | None = None, on_ready=None, parent_fd: int 
         os.close(ready_fd)
     if on_ready is not None:
         on_ready()
-
-    poller = select.poll()
-    poller.register(listener, select.POLLIN)
     if parent_fd is not None:
-        poller.register(parent_fd, select.POLLIN | select.POLLHUP)
-    clients: dict[int, _Client] = {}
-    channel_ids: dict[bytes, int] = {}
-    size = RECORD.size
-    listen_fd = listener.fileno()
+        relay.poller.register(parent_fd, select.POLLIN | select.POLLHUP)
     try:
         while not stop:
-            try:
-                events = poller.poll(200)
-            except InterruptedError:
-                continue
-            touched: list[_Client] = []
-            for fd, ev in events:
-                if fd == listen_fd:
-                    conn, _ = listener.accept()
-                    conn.setblocking(False)
-                    conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-                    clients[conn.fileno()] = _Client(conn)
-                    poller.register(conn, select.POLLIN)
-                    continue
-                if fd == parent_fd:
-                    stop = True
-                    break
-                client = clients.get(fd)
-                if client is None:
-                    continue
-                if ev & select.POLLOUT:
-                    _flush(client, poller)
-                if not ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
-                    continue
-                try:
-                    data = client.sock.recv(1 << 16)
-                except (BlockingIOError, InterruptedError):
-                    continue
-                except OSError:
-                    data = b""
-                if not data:
-                    poller.unregister(fd)
-                    client.sock.close()
-                    del clients[fd]
-                    continue
-                if client.hello_done and not client.inbuf and len(data) % size == 0:
-                    chunk = data                   # the usual case: whole records, no copy
-                else:
-                    client.inbuf += data
-                    if not client.hello_done and not _read_hello(client, channel_ids):
-                        if client.sock.fileno() < 0:      # a bad hello: the client was dropped
-                            poller.unregister(fd)
-                            del clients[fd]
-                        continue
-                    usable = len(client.inbuf) - len(client.inbuf) % size
-                    if not usable:
-                        continue
-                    chunk = bytes(client.inbuf[:usable])
-                    del client.inbuf[:usable]
-                _relay(client, chunk, clients.values(), touched)
-            for other in touched:
-                if other.outbuf:
-                    _flush(other, poller)
+            if relay.step(200, watch_fd=parent_fd) is None:
+                break
     finally:
-        for client in clients.values():
-            client.sock.close()
-        listener.close()
-        try:
-            os.unlink(path)
-        except OSError:
-            pass
+        relay.close()
 
 
-def _relay(sender: _Client, chunk: bytes, clients, touched: list) -> None:
+def _relay(sender: _Client, chunk: bytes, clients, touched: set) -> None:
     """Append the chunk's records to every other client of their channels (whole chunk where it can)."""
     used = set(chunk[CHANNEL_OFFSET::RECORD.size])
     size = RECORD.size
@@ -159,7 +236,7 @@ def _relay(sender: _Client, chunk: bytes, clients, touched: list) -> None:
             else:     # keep the chunk's order across the client's channels
                 other.outbuf += b"".join(chunk[i:i + size] for i in range(0, len(chunk), size)
                                          if chunk[i + CHANNEL_OFFSET] in mine)
-        touched.append(other)
+        touched.add(other)
 
 
 def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
@@ -174,14 +251,10 @@ def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
     if len(parts) != 3 or parts[0] != HELLO_MAGIC or not all(names) or parts[2] not in (b"0", b"1"):
         client.sock.close()
         return False
-    ids = []
-    for name in names:
-        if name not in channel_ids:
-            if len(channel_ids) >= MAX_CHANNELS:
-                client.sock.close()
-                return False
-            channel_ids[name] = len(channel_ids)
-        ids.append(channel_ids[name])
+    if len(set(names) - channel_ids.keys()) + len(channel_ids) > MAX_CHANNELS:
+        client.sock.close()
+        return False
+    ids = [_channel_id(channel_ids, name) for name in names]
     client.channels = frozenset(ids)
     client.receive_own = parts[2] == b"1"
     client.hello_done = True
@@ -191,6 +264,12 @@ def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
         client.sock.close()
         return False
     return True
+
+
+def _channel_id(channel_ids: dict[bytes, int], name: bytes) -> int:
+    if name not in channel_ids:
+        channel_ids[name] = len(channel_ids)
+    return channel_ids[name]
 
 
 def _flush(client: _Client, poller: select.poll) -> None:

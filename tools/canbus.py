@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import abc
 import errno
+import math
 import os
 import select
 import socket as _socket
@@ -26,7 +27,7 @@ from typing import Iterator
 
 import can
 
-from tools.busserver import HELLO_MAGIC, RECORD
+from tools.busserver import HELLO_MAGIC, RECORD, BusRelay
 from tools.errors import UserError
 from tools.frames import BUSES, Frame
 
@@ -331,6 +332,84 @@ class LocalLink(Link):
             self._bus.shutdown()
         except Exception:  # best effort
             pass
+
+
+class HostLink(Link):
+    """The default bus hosted in this process (tools.busserver.BusRelay): this node's frames go straight to the
+    clients' sockets and theirs come straight here, in the relay's one total order per channel. Frames between
+    two clients (EMA_STATUS to the ABS, PRESSURE_CMD to the EMA) wait in the relay until this node's next send
+    or `LAZY_FLUSH_S`, so each client gets one write per tick."""
+
+    LAZY_FLUSH_S = 0.001
+
+    def __init__(self, path: str, buses: list[str]) -> None:
+        try:
+            self._relay = BusRelay(path, tuple(buses))
+        except OSError as exc:
+            raise UserError(f"cannot host the default bus at {path} ({exc.strerror}); is another run using it?") from exc
+        self.buses = tuple(buses)
+        self.log_channels = {b: b for b in buses}
+        self._chan = {b: self._relay.channel_ids[b.encode()] for b in buses}
+        self._bus_of = {i: b for b, i in self._chan.items()}
+        self._pending_since: float | None = None
+        self.frames_tx = 0
+        self.frames_rx = 0
+
+    def wait_for_clients(self, count: int, timeout_s: float) -> None:
+        """Until `count` clients have joined (the run's other nodes), relaying meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        while self._relay.members < count:
+            if time.monotonic() > deadline:
+                raise BusFailure(f"only {self._relay.members} of the run's {count} other nodes joined the bus "
+                                 f"within {timeout_s:.0f} s")
+            self._relay.step(50)
+
+    def send(self, out, timestamp: float = 0.0) -> None:
+        if not out:
+            return
+        pack = RECORD.pack
+        chan = self._chan
+        now = timestamp or time.time()
+        self._relay.publish(b"".join([pack(now, fid, len(data), 0, chan[bus], data) for bus, fid, data in out]))
+        self._pending_since = None
+        self.frames_tx += len(out)
+
+    def recv(self, timeout: float) -> list[Frame]:
+        relay = self._relay
+        now = time.monotonic()
+        deadline = now + timeout
+        while True:
+            wait = deadline - now
+            if relay.pending:                     # frames between clients: out within LAZY_FLUSH_S at the latest
+                if self._pending_since is None:
+                    self._pending_since = now
+                due = self._pending_since + self.LAZY_FLUSH_S - now
+                if due <= 0:
+                    relay.flush_all()
+                    self._pending_since = None
+                else:
+                    wait = min(wait, due)
+            payload = relay.step(max(0, math.ceil(wait * 1000.0)), flush=False)
+            if payload:
+                break
+            now = time.monotonic()
+            if now >= deadline:
+                return []
+        bus_of = self._bus_of
+        frames = [_new_frame(Frame, (arb & _ID_MASK, data if dlc >= 8 else data[:dlc], dlc, bus_of.get(chan, ""),
+                                     stamp, bool(arb & _EXT_FLAG), bool(arb & _RTR_FLAG), bool(arb & _ERR_FLAG)))
+                  for stamp, arb, dlc, _flags, chan, data in RECORD.iter_unpack(payload)]
+        self.frames_rx += len(frames)
+        return frames
+
+    def close(self, linger_s: float = 0.0) -> None:
+        """With `linger_s`: first let the clients answer the stop tick and hang up (up to that long)."""
+        relay = self._relay
+        relay.flush_all()
+        deadline = time.monotonic() + linger_s
+        while relay.clients and time.monotonic() < deadline:
+            relay.step(20)
+        relay.close()
 
 
 class PortsLink(Link):

@@ -134,6 +134,20 @@ class BusServer:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
+class HostedBus:
+    """The default bus of a lockstep run, hosted by the plant node: a private folder for its socket (the plant
+    listens there and removes the socket; the folder goes here)."""
+
+    realtime_setup = None
+
+    def __init__(self) -> None:
+        self.dir = tempfile.mkdtemp(prefix="abs-hil-bus-")
+        self.path = os.path.join(self.dir, "bus.sock")
+
+    def stop(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
 RUN_MARKERS = ("run_config.json", "summary.json")
 
 
@@ -215,10 +229,16 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     node_class = node_class or NodeProcess
     preflight(cfg)                   # the user's mistakes before anything is written or started
     out = prepare_out(Path(cfg.out))
-    server = BusServer(realtime=cfg.realtime) if start_server else None
+    # A lockstep run hosts the default bus in the plant's process (tools.canbus.HostLink); real time keeps the
+    # relay in a process of its own, at its own real-time priority.
+    hosted = start_server and not cfg.realtime
+    server = (HostedBus() if hosted else BusServer(realtime=cfg.realtime)) if start_server else None
     if server is not None:
         for spec in cfg.buses.values():
             spec["kwargs"] = {**spec.get("kwargs", {}), "socket": server.path}
+    if hosted:
+        cfg.bus_host = server.path
+        cfg.bus_host_clients = len(cfg.controller_roles) + len(extra_roles)
     cfg_path = out / "run_config.json"
     cfg.save(cfg_path)
     nodes: list[NodeProcess] = []
@@ -228,13 +248,17 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
     follower = None
     try:
+        if hosted:                       # all at once: the others connect as soon as the plant listens
+            plant = node_class("plant", cfg_path, out)
+            nodes.append(plant)
         for role in list(cfg.controller_roles) + list(extra_roles):
             nodes.append(node_class(role, cfg_path, out))
         for node in nodes:
             node.wait_ready(READY_TIMEOUT_S)
-        plant = node_class("plant", cfg_path, out)
-        nodes.insert(0, plant)
-        plant.wait_ready(READY_TIMEOUT_S)
+        if not hosted:
+            plant = node_class("plant", cfg_path, out)
+            nodes.insert(0, plant)
+            plant.wait_ready(READY_TIMEOUT_S)
         follower = follow_progress(plant, progress)
         failure = watch(nodes, cfg_path) if watch else _watch(nodes)
     except NodeDied as exc:

@@ -152,6 +152,8 @@ class RunConfig:
     actuator: str = "ema"               # "ema": the EMA node drives the motor; "ideal": EMA bypassed (in-process)
     abs_law: str | None = None          # FILE.py:CLASS, a control law of the user's in place of the ABS firmware
     ema_law: str | None = None          # the same for the EMA
+    bus_host: str | None = None         # lockstep on the default bus: the plant hosts the relay at this socket
+    bus_host_clients: int = 0           # ... and starts once this many other nodes have joined it
 
     def bus_spec(self, name: str) -> BusSpec:
         return BusSpec(**self.buses[name])

@@ -14,10 +14,14 @@ import time
 import traceback
 from pathlib import Path
 
-from tools.canbus import BusFailure, open_link
+from tools.canbus import BusFailure, HostLink, open_link
 from tools.frames import BusDatabase
 from tools.nodes import build, engine
 from tools.scenario import RunConfig
+
+
+JOIN_TIMEOUT_S = 60.0     # a hosting plant waits this long for the run's other nodes to join its bus
+HOST_LINGER_S = 2.0       # ... and at the end this long for them to hang up
 
 
 def stats_path(out: Path, role: str) -> Path:
@@ -45,9 +49,14 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
     try:
         if role == "plant":
             buses = db.buses_of("PLANT") + [b for b in db.buses_of("MOTOR_DRIVE") if b not in db.buses_of("PLANT")]
-            link = open_link({b: cfg.bus_spec(b) for b in buses})
+            if cfg.bus_host:
+                link = HostLink(cfg.bus_host, buses)     # listening before anything else: the others connect now
+            else:
+                link = open_link({b: cfg.bus_spec(b) for b in buses})
             node = build.make_plant_node(cfg, db, link.log_channels)
             announce()
+            if cfg.bus_host:
+                link.wait_for_clients(cfg.bus_host_clients, JOIN_TIMEOUT_S)
             loop_started = time.monotonic()
             if cfg.realtime:
                 jitter = engine.run_plant_realtime(node, link, should_exit, stats)
@@ -80,7 +89,11 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
         stats["wall_time_s"] = round(time.monotonic() - started, 3)
         stats["cpu_time_s"] = round(time.process_time(), 3)
         stats["peak_rss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        if link is not None:
+        if isinstance(link, HostLink):
+            # the others answer the stop tick and hang up before the bus goes (not after a stop signal: the
+            # launcher stops them next)
+            link.close(HOST_LINGER_S if node is not None and node.stop_sent and not stop["flag"] else 0.0)
+        elif link is not None:
             link.close()
         if out.is_dir():
             stats_path(out, role).write_text(json.dumps(stats, indent=2))
