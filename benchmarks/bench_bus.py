@@ -2,13 +2,14 @@
 
     python benchmarks/bench_bus.py [--quick] [--skip-realtime] [--skip-paper]
 
-1. the default bus's raw ping-pong: two processes, one frame each way, through the records path the nodes use
-   (tools.canbus.LocalLink), and through python-can's Message API;
+1. the default bus's raw ping-pong: two processes, one frame each way, through the bus server on the records path
+   the nodes use (tools.canbus.LocalLink) and through python-can's Message API; and between a client and a
+   process hosting the bus (tools.canbus.HostLink, what the plant of a lockstep run does);
 2. lockstep ticks/s inside the loop, separate processes on the default bus and MIL, and the multi-process rate
    as a fraction of the ping-pong rate of step 1;
 3. end-to-end wall time of `abs-hil run --runway dry --out D` (the 29.8 s stop), both ways;
 4. `abs-hil run --runway dry --duration 60 --realtime`: tick jitter p50/p99/max, missed deadlines, stop distance
-   against the lockstep run's;
+   against the lockstep run's; and the machine's floor: one process that only waits for 1 ms deadlines;
 5. `abs-hil paper --out D` wall time (2 workers);
 6. per node: CPU time per tick and peak RSS.
 At the 1 kHz base tick, ticks/s / 1000 is the real-time factor.
@@ -82,6 +83,65 @@ def ping_pong(n: int) -> tuple[float, float]:
     return records, messages
 
 
+def host_ping_pong(n: int) -> float:
+    """Round trips/s between a client and a process hosting the default bus (tools.canbus.HostLink), the path
+    of a lockstep run: the plant hosts the bus, each controller is a client."""
+    from tools.canbus import HostLink
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "bus.sock")
+        link = HostLink(path, ["brake"])
+        echo = subprocess.Popen([sys.executable, "-c", ECHO, path], stdout=subprocess.PIPE, cwd=ROOT)
+        try:
+            link.wait_for_clients(1, 30.0)
+            echo.stdout.readline()
+            out = [("brake", 0x100, b"\x01\x02\x03\x04")]
+
+            def round_trip() -> None:
+                link.send(out)
+                if not link.recv(2.0):
+                    raise RuntimeError("echo lost a frame")
+
+            for _ in range(200):
+                round_trip()
+            start = time.perf_counter()
+            for _ in range(n):
+                round_trip()
+            rate = n / (time.perf_counter() - start)
+            link.send([("brake", 0x7FF, b"")])
+            echo.wait(10)
+        finally:
+            if echo.poll() is None:
+                echo.kill()
+            link.close()
+    return rate
+
+
+FLOOR = """
+import sys, time
+from tools.nodes import rt
+rt.configure("plant")
+period, n = 0.001, int(sys.argv[1])
+late = []
+start = time.monotonic()
+for k in range(n):
+    deadline = start + k * period
+    rt.wait_until(deadline, lambda timeout: time.sleep(timeout) if timeout > 0 else None)
+    late.append(time.monotonic() - deadline)
+late.sort()
+print(late[n // 2], late[int(0.99 * (n - 1))], late[-1], sum(1 for x in late if x > period))
+"""
+
+
+def realtime_floor(ticks: int) -> tuple[float, float, float, int]:
+    """The machine's own floor for item 4: one process doing nothing but wait for 1 ms deadlines the way the
+    real-time plant does (tools/nodes/rt.py: same scheduling, sleep then spin): (p50, p99, max) lateness in s
+    and the deadlines missed by a full period."""
+    out = subprocess.run([sys.executable, "-c", FLOOR, str(ticks)], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.split()
+    return float(out[0]), float(out[1]), float(out[2]), int(out[3])
+
+
 def abs_hil(*args: str) -> tuple[dict, float]:
     with tempfile.TemporaryDirectory() as out:
         started = time.monotonic()
@@ -107,15 +167,18 @@ def main() -> int:
     print(f"python {platform.python_version()} on {platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.2f}")
     records, messages = ping_pong(20000)
-    print(f"1. default bus ping-pong: {records:,.0f} round trips/s ({1e6 / records:.0f} us) on the records path; "
-          f"{messages:,.0f}/s ({1e6 / messages:.0f} us) through python-can Messages")
+    hosted = host_ping_pong(20000)
+    print(f"1. default bus ping-pong, two clients through the bus server: {records:,.0f} round trips/s "
+          f"({1e6 / records:.0f} us) on the records path; {messages:,.0f}/s ({1e6 / messages:.0f} us) through "
+          f"python-can Messages; a client and the process hosting the bus (a lockstep run's path): "
+          f"{hosted:,.0f}/s ({1e6 / hosted:.0f} us)")
     run = ["run", "--runway", "dry"] + (["--duration", "10"] if args.quick else [])
     mp, mp_wall = abs_hil(*run)
     mil, mil_wall = abs_hil(*run, "--mil")
     mp_rate = 1000.0 * mp["loop_realtime_factor"]
     print(f"2. lockstep inside the loop: separate processes {mp_rate:,.0f} ticks/s = {mp['loop_realtime_factor']:.2f}x "
-          f"real time = {mp_rate / records:.0%} of the ping-pong rate; MIL {1000 * mil['loop_realtime_factor']:,.0f} "
-          f"ticks/s = {mil['loop_realtime_factor']:.2f}x")
+          f"real time = {mp_rate / records:.0%} of the two-client ping-pong rate, {mp_rate / hosted:.0%} of the hosted "
+          f"one; MIL {1000 * mil['loop_realtime_factor']:,.0f} ticks/s = {mil['loop_realtime_factor']:.2f}x")
     print(f"3. `abs-hil {' '.join(run)} --out D` ({mp['sim_time_s']} s simulated) end to end: separate processes "
           f"{mp_wall:.2f} s (loop {mp['loop_wall_s']:.2f} s), --mil {mil_wall:.2f} s (loop {mil['loop_wall_s']:.2f} s)")
     if not args.skip_realtime:
@@ -128,6 +191,11 @@ def main() -> int:
         print(f"4. real time {rt['sim_time_s']} s: tick jitter p50 {j['p50_ms']} ms, p99 {j['p99_ms']} ms, max "
               f"{j['max_ms']} ms; missed deadlines {rt['deadline_misses']} ({rt['deadline_miss_fraction']:.3%} of the "
               f"ticks){versus}; scheduling {sched}")
+        ticks = 10000 if args.quick else 60000
+        p50, p99, top, missed = realtime_floor(ticks)
+        print(f"   the machine's floor, one process only waiting for {ticks:,} deadlines of 1 ms as the plant does: "
+              f"lateness p50 {1e3 * p50:.3f} ms, p99 {1e3 * p99:.3f} ms, max {1e3 * top:.1f} ms; missed {missed} "
+              f"({missed / ticks:.3%})")
     if not (args.skip_paper or args.quick):
         with tempfile.TemporaryDirectory() as out:
             started = time.monotonic()

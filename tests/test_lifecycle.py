@@ -1,5 +1,5 @@
-"""Processes never outlive their run: nodes and the bus server end when the launcher dies by any signal
-(SIGKILL included: tools/lifecycle.py), and the bus server's temporary folder goes with them."""
+"""Processes never outlive their run: nodes (and a bus server of their own) end when the launcher dies by any signal
+(SIGKILL included: tools/lifecycle.py), and the bus's temporary folder goes with them."""
 from __future__ import annotations
 
 import os
@@ -38,15 +38,15 @@ def _start(tmp_path: Path, stub_controllers):
     launcher = psutil.Process(proc.pid)
     deadline = time.monotonic() + 60
     children = []
-    while time.monotonic() < deadline:     # bus server, ABS, EMA and the plant, and time running
+    while time.monotonic() < deadline:     # ABS, EMA and the plant (hosting the bus), and time running
         children = launcher.children(recursive=True)
-        if len(children) >= 4 and (out / "bus.log").exists() and (out / "bus.log").stat().st_size > 0:
+        if len(children) >= 3 and (out / "bus.log").exists() and (out / "bus.log").stat().st_size > 0:
             break
         time.sleep(0.1)
     else:
         proc.kill()
         pytest.fail(f"the run did not start: {proc.stderr.read().decode()[-500:] if proc.poll() is not None else ''}")
-    assert list(tmp.glob("abs-hil-bus-*")), "the bus server's private folder should exist while it runs"
+    assert list(tmp.glob("abs-hil-bus-*")), "the bus's private folder should exist while it runs"
     return proc, children, tmp
 
 

@@ -20,6 +20,7 @@ import math
 import os
 import select
 import socket as _socket
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,6 +77,7 @@ class LocalBus(can.BusABC):
         self._sock = sock
         self._buf = bytearray()
         self._pos = 0
+        self._rcvtimeo: float | None = None
         self.channel_ids = dict(zip(names, ids))
         self.channel_names = dict(zip(ids, names))
         self._default_id = ids[0]
@@ -136,6 +138,8 @@ class LocalBus(can.BusABC):
         if self._pos:
             del self._buf[: self._pos]
             self._pos = 0
+        if timeout is not None and timeout >= BLOCKING_RECV_MIN_S:
+            return self._fill_blocking(timeout)
         deadline = None if timeout is None else time.monotonic() + timeout
         while len(self._buf) < size:
             try:
@@ -158,6 +162,33 @@ class LocalBus(can.BusABC):
         return True
 
 
+    def _fill_blocking(self, timeout: float) -> bool:
+        """_fill for a long wait (a lockstep node between ticks): one blocking recv bounded by the socket's
+        SO_RCVTIMEO (kernel resolution: a jiffy) instead of a try, a select and a recv per wake-up."""
+        if self._rcvtimeo != timeout:
+            sec = int(timeout)
+            self._sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVTIMEO,
+                                  _TIMEVAL.pack(sec, int((timeout - sec) * 1e6)))
+            self._rcvtimeo = timeout
+        deadline = time.monotonic() + timeout
+        while len(self._buf) < RECORD.size:
+            try:
+                chunk = self._sock.recv(1 << 16)
+            except (BlockingIOError, InterruptedError):
+                chunk = None                           # the receive timeout passed
+            except OSError as exc:
+                raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
+            if chunk == b"":
+                raise can.CanOperationError("abs-hil bus server closed the connection")
+            if chunk:
+                self._buf += chunk
+            elif time.monotonic() >= deadline:
+                return False
+        return True
+
+
+BLOCKING_RECV_MIN_S = 0.02    # waits this long or longer block in recv itself (SO_RCVTIMEO); shorter ones select
+_TIMEVAL = struct.Struct("@ll")
 CONNECT_WAIT_S = 10.0     # a node started together with its bus server (README) waits this long for the socket
 
 
@@ -342,7 +373,8 @@ class HostLink(Link):
 
     LAZY_FLUSH_S = 0.001
 
-    def __init__(self, path: str, buses: list[str]) -> None:
+    def __init__(self, path: str, buses: list[str], remove_dir: bool = False) -> None:
+        self._remove_dir = remove_dir        # the socket's folder is a launcher's private one: it goes with the bus
         try:
             self._relay = BusRelay(path, tuple(buses))
         except OSError as exc:
@@ -355,10 +387,10 @@ class HostLink(Link):
         self.frames_tx = 0
         self.frames_rx = 0
 
-    def wait_for_clients(self, count: int, timeout_s: float) -> None:
+    def wait_for_clients(self, count: int, timeout_s: float, should_exit=lambda: False) -> None:
         """Until `count` clients have joined (the run's other nodes), relaying meanwhile."""
         deadline = time.monotonic() + timeout_s
-        while self._relay.members < count:
+        while self._relay.members < count and not should_exit():
             if time.monotonic() > deadline:
                 raise BusFailure(f"only {self._relay.members} of the run's {count} other nodes joined the bus "
                                  f"within {timeout_s:.0f} s")
@@ -410,6 +442,11 @@ class HostLink(Link):
         while relay.clients and time.monotonic() < deadline:
             relay.step(20)
         relay.close()
+        if self._remove_dir:
+            try:
+                os.rmdir(os.path.dirname(os.path.abspath(relay.path)))
+            except OSError:
+                pass
 
 
 class PortsLink(Link):

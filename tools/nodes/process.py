@@ -50,13 +50,14 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
         if role == "plant":
             buses = db.buses_of("PLANT") + [b for b in db.buses_of("MOTOR_DRIVE") if b not in db.buses_of("PLANT")]
             if cfg.bus_host:
-                link = HostLink(cfg.bus_host, buses)     # listening before anything else: the others connect now
+                # listening before anything else, so that the others connect now; the folder is the launcher's
+                link = HostLink(cfg.bus_host, buses, remove_dir=True)
             else:
                 link = open_link({b: cfg.bus_spec(b) for b in buses})
             node = build.make_plant_node(cfg, db, link.log_channels)
             announce()
             if cfg.bus_host:
-                link.wait_for_clients(cfg.bus_host_clients, JOIN_TIMEOUT_S)
+                link.wait_for_clients(cfg.bus_host_clients, JOIN_TIMEOUT_S, should_exit)
             loop_started = time.monotonic()
             if cfg.realtime:
                 jitter = engine.run_plant_realtime(node, link, should_exit, stats)
