@@ -313,6 +313,14 @@ class Link(abc.ABC):
     def recv(self, timeout: float) -> list[Frame]:
         """Every frame available now, waiting up to `timeout` for the first."""
 
+    filtered = 0        # frames the acceptance filter kept from `recv`
+
+    def set_acceptance_filter(self, others: frozenset[int]) -> None:
+        """Standard-id frames with these ids (known messages for other nodes) are counted in `filtered` and not
+        returned, as a CAN controller's acceptance filter drops them before the firmware sees them; unknown
+        ids, extended and error frames still come through, to be judged and counted by the receiver. The
+        default bus filters (LocalLink); a python-can interface hands every frame over, as without a filter."""
+
     def close(self) -> None:
         pass
 
@@ -326,6 +334,7 @@ class LocalLink(Link):
         self.log_channels = {b: b for b in buses}
         self._chan = {b: bus.channel_ids[b] for b in buses}
         self._bus_of = {i: b for b, i in self._chan.items()}
+        self._others: frozenset[int] = frozenset()
         self.frames_tx = 0
         self.frames_rx = 0
 
@@ -348,12 +357,14 @@ class LocalLink(Link):
             raise BusFailure(f"default bus: receive failed: {exc}") from exc
         if not payload:
             return []
-        bus_of = self._bus_of
-        frames = [_new_frame(Frame, (arb & _ID_MASK, data if dlc >= 8 else data[:dlc], dlc, bus_of.get(chan, ""),
-                                     stamp, bool(arb & _EXT_FLAG), bool(arb & _RTR_FLAG), bool(arb & _ERR_FLAG)))
-                  for stamp, arb, dlc, _flags, chan, data in RECORD.iter_unpack(payload)]
-        self.frames_rx += len(frames)
+        frames = _frames(payload, self._bus_of, self._others)
+        count = len(payload) // RECORD.size
+        self.frames_rx += count
+        self.filtered += count - len(frames)
         return frames
+
+    def set_acceptance_filter(self, others: frozenset[int]) -> None:
+        self._others = frozenset(others)
 
     def fileno(self) -> int:
         return self._bus.fileno()
@@ -372,6 +383,9 @@ class HostLink(Link):
     or `LAZY_FLUSH_S`, so each client gets one write per tick."""
 
     LAZY_FLUSH_S = 0.001
+    SPIN_S = 300e-6              # the busy-poll before a blocking wait (`_spin`)
+    SPIN_GIVE_UP = 4
+    SPIN_REST = 256
 
     def __init__(self, path: str, buses: list[str], remove_dir: bool = False) -> None:
         self._remove_dir = remove_dir        # the socket's folder is a launcher's private one: it goes with the bus
@@ -384,6 +398,9 @@ class HostLink(Link):
         self._chan = {b: self._relay.channel_ids[b.encode()] for b in buses}
         self._bus_of = {i: b for b, i in self._chan.items()}
         self._pending_since: float | None = None
+        self.spin_s = self.SPIN_S
+        self._spin_misses = 0
+        self._spin_rest = 0
         self.frames_tx = 0
         self.frames_rx = 0
 
@@ -421,18 +438,40 @@ class HostLink(Link):
                     self._pending_since = None
                 else:
                     wait = min(wait, due)
+            payload = self._spin(min(wait, self.spin_s)) if self.spin_s > 0 else b""
+            if payload:
+                break
             payload = relay.step(max(0, math.ceil(wait * 1000.0)), flush=False)
             if payload:
                 break
             now = time.monotonic()
             if now >= deadline:
                 return []
-        bus_of = self._bus_of
-        frames = [_new_frame(Frame, (arb & _ID_MASK, data if dlc >= 8 else data[:dlc], dlc, bus_of.get(chan, ""),
-                                     stamp, bool(arb & _EXT_FLAG), bool(arb & _RTR_FLAG), bool(arb & _ERR_FLAG)))
-                  for stamp, arb, dlc, _flags, chan, data in RECORD.iter_unpack(payload)]
+        frames = _frames(payload, self._bus_of, frozenset())
         self.frames_rx += len(frames)
         return frames
+
+    def _spin(self, budget: float) -> bytes:
+        """Poll without sleeping for up to `budget` s. The answers to a tick usually come within a few hundred
+        microseconds; a process that blocks instead leaves its CPU idle, and waking an idle CPU is slow (on a
+        VM: several times the round trip itself). After SPIN_GIVE_UP waits in a row that spinning did not
+        shorten (a loaded machine, where it would only take the others' CPU), it rests for SPIN_REST waits."""
+        if self._spin_rest:
+            self._spin_rest -= 1
+            return b""
+        relay = self._relay
+        end = time.monotonic() + budget
+        while True:
+            payload = relay.step(0, flush=False)
+            if payload:
+                self._spin_misses = 0
+                return payload
+            if time.monotonic() >= end:
+                self._spin_misses += 1
+                if self._spin_misses >= self.SPIN_GIVE_UP:
+                    self._spin_misses = 0
+                    self._spin_rest = self.SPIN_REST
+                return b""
 
     def close(self, linger_s: float = 0.0) -> None:
         """With `linger_s`: first let the clients answer the stop tick and hang up (up to that long)."""
@@ -447,6 +486,13 @@ class HostLink(Link):
                 os.rmdir(os.path.dirname(os.path.abspath(relay.path)))
             except OSError:
                 pass
+
+
+def _frames(payload: bytes, bus_of: dict[int, str], others: frozenset[int]) -> list[Frame]:
+    """Records to frames, leaving out the standard-id frames of `others` (an acceptance filter)."""
+    return [_new_frame(Frame, (arb & _ID_MASK, data if dlc >= 8 else data[:dlc], dlc, bus_of.get(chan, ""),
+                               stamp, bool(arb & _EXT_FLAG), bool(arb & _RTR_FLAG), bool(arb & _ERR_FLAG)))
+            for stamp, arb, dlc, _flags, chan, data in RECORD.iter_unpack(payload) if arb not in others]
 
 
 class PortsLink(Link):

@@ -53,9 +53,7 @@ def run_inprocess(plant, controllers: list, should_exit=lambda: False, probe=Non
     the end of the queue, as it would follow on a real bus. A controller's acceptance filter (`rx_ids`) is
     applied here: a frame the DBC gives to other nodes is counted as received but not handed over (what the
     node's receive checks would do with it: nothing)."""
-    known = plant.db.by_id.keys()
-    routes = {bus: [(n, frozenset(known) - n.rx_ids if hasattr(n, "rx_ids") else frozenset())
-                    for n in controllers if bus in n.buses] for bus in BUSES}
+    routes = {bus: [(n, acceptance_filter(n)) for n in controllers if bus in n.buses] for bus in BUSES}
     tick = 0
     with quiet_gc():
         while not should_exit():
@@ -111,8 +109,26 @@ def run_virtual(plant, plant_link, controllers: list[tuple[object, object]]) -> 
 def run_controller(node, link, realtime: bool, should_exit=lambda: False, stats: dict | None = None) -> None:
     """A controller process: lockstep (tick frames drive it) or real time (its own timer; `stats` gets what the
     OS granted, tools/nodes/rt.py)."""
-    if realtime:
-        return _run_controller_realtime(node, link, should_exit, {} if stats is None else stats)
+    others = acceptance_filter(node)
+    if others:
+        link.set_acceptance_filter(others)
+    try:
+        if realtime:
+            return _run_controller_realtime(node, link, should_exit, {} if stats is None else stats)
+        return _run_controller_lockstep(node, link, should_exit)
+    finally:
+        node.frames_rx += link.filtered             # received, as in MIL, though never handed over
+
+
+def acceptance_filter(node) -> frozenset[int]:
+    """The ids of the DBC's messages for other nodes on this node's buses (what its acceptance filter drops)."""
+    rx_ids = getattr(node, "rx_ids", None)
+    if rx_ids is None:
+        return frozenset()
+    return frozenset(fid for fid in node.db.by_id if fid <= 0x7FF) - rx_ids
+
+
+def _run_controller_lockstep(node, link, should_exit) -> None:
     started = False
     last_heard = time.monotonic()
     with quiet_gc():
