@@ -17,7 +17,9 @@ At the 1 kHz base tick, ticks/s / 1000 is the real-time factor.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import shutil
 import os
 import platform
 import subprocess
@@ -120,36 +122,55 @@ def host_ping_pong(n: int) -> float:
 FLOOR = """
 import sys, time
 from tools.nodes import rt
-rt.configure("plant")
+spin = sys.argv[2] == "spin"
+if not spin:
+    rt.configure("plant")
 period, n = 0.001, int(sys.argv[1])
 late = []
 start = time.monotonic()
 for k in range(n):
     deadline = start + k * period
-    rt.wait_until(deadline, lambda timeout: time.sleep(timeout) if timeout > 0 else None)
+    if spin:
+        while time.monotonic() < deadline:
+            pass
+    else:
+        rt.wait_until(deadline, lambda timeout: time.sleep(timeout) if timeout > 0 else None)
     late.append(time.monotonic() - deadline)
 late.sort()
 print(late[n // 2], late[int(0.99 * (n - 1))], late[-1], sum(1 for x in late if x > period))
 """
 
 
-def realtime_floor(ticks: int) -> tuple[float, float, float, int]:
+def realtime_floor(ticks: int, spin: bool = False) -> tuple[float, float, float, int]:
     """The machine's own floor for item 4: one process doing nothing but wait for 1 ms deadlines the way the
-    real-time plant does (tools/nodes/rt.py: same scheduling, sleep then spin): (p50, p99, max) lateness in s
-    and the deadlines missed by a full period."""
-    out = subprocess.run([sys.executable, "-c", FLOOR, str(ticks)], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout.split()
+    real-time plant does (tools/nodes/rt.py: same scheduling, sleep then spin), or spinning all the time at normal
+    priority (`spin`, what a bench could do with a core to spare): (p50, p99, max) lateness in s and the
+    deadlines missed by a full period."""
+    out = subprocess.run([sys.executable, "-c", FLOOR, str(ticks), "spin" if spin else "sleep"], cwd=ROOT,
+                         capture_output=True, text=True, check=True).stdout.split()
     return float(out[0]), float(out[1]), float(out[2]), int(out[3])
 
 
-def abs_hil(*args: str) -> tuple[dict, float]:
-    with tempfile.TemporaryDirectory() as out:
+def abs_hil(*args: str, keep: Path | None = None) -> tuple[dict, float]:
+    """Run `abs-hil ARGS --out D`: (summary, wall time). With `keep`, D is that folder and stays."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = keep or Path(tmp) / "run"
         started = time.monotonic()
-        subprocess.run([sys.executable, "-m", "tools", *args, "--out", f"{out}/run"], check=True, cwd=ROOT,
-                       stdout=subprocess.DEVNULL)
+        subprocess.run([sys.executable, "-m", "tools", *args, "--out", str(out), "--overwrite"], check=True,
+                       cwd=ROOT, stdout=subprocess.DEVNULL)
         wall = time.monotonic() - started
-        summary = json.loads((Path(out) / "run" / "summary.json").read_text())
+        summary = json.loads((out / "summary.json").read_text())
     return summary, wall
+
+
+def failsafe_s(run: Path, above_mps: float = 10.0) -> float:
+    """Time the ABS reported FAILSAFE_PILOT (ABS_STATUS.Mode 3) while the aircraft rolled above `above_mps`."""
+    with open(run / "signals.csv", newline="") as f:
+        rows = csv.reader(f)
+        head = next(rows)
+        mode, vx = head.index("ABS_STATUS.Mode"), head.index("AIRCRAFT_SPEED.Vx")
+        ticks = sum(1 for r in rows if r[mode] == "3" and r[vx] and float(r[vx]) > above_mps)
+    return ticks * 0.001
 
 
 def nodes_line(s: dict) -> str:
@@ -182,7 +203,9 @@ def main() -> int:
     print(f"3. `abs-hil {' '.join(run)} --out D` ({mp['sim_time_s']} s simulated) end to end: separate processes "
           f"{mp_wall:.2f} s (loop {mp['loop_wall_s']:.2f} s), --mil {mil_wall:.2f} s (loop {mil['loop_wall_s']:.2f} s)")
     if not args.skip_realtime:
-        rt, _ = abs_hil("run", "--runway", "dry", "--duration", "10" if args.quick else "60", "--realtime")
+        rt_out = Path(tempfile.mkdtemp(prefix="bench-rt-"))
+        rt, _ = abs_hil("run", "--runway", "dry", "--duration", "10" if args.quick else "60", "--realtime",
+                        keep=rt_out)
         j = rt["tick_jitter_ms"]
         stop = rt.get("stop_distance_m")
         ref = mp.get("stop_distance_m") if not args.quick else None
@@ -191,11 +214,15 @@ def main() -> int:
         print(f"4. real time {rt['sim_time_s']} s: tick jitter p50 {j['p50_ms']} ms, p99 {j['p99_ms']} ms, max "
               f"{j['max_ms']} ms; missed deadlines {rt['deadline_misses']} ({rt['deadline_miss_fraction']:.3%} of the "
               f"ticks){versus}; scheduling {sched}")
+        print(f"   FAILSAFE_PILOT while rolling above 10 m/s: {failsafe_s(rt_out):.3f} s")
+        shutil.rmtree(rt_out, ignore_errors=True)
         ticks = 10000 if args.quick else 60000
-        p50, p99, top, missed = realtime_floor(ticks)
-        print(f"   the machine's floor, one process only waiting for {ticks:,} deadlines of 1 ms as the plant does: "
-              f"lateness p50 {1e3 * p50:.3f} ms, p99 {1e3 * p99:.3f} ms, max {1e3 * top:.1f} ms; missed {missed} "
-              f"({missed / ticks:.3%})")
+        for spin, how in ((False, "as the plant does (SCHED_FIFO, sleep, then spin the last 150 us)"),
+                          (True, "spinning all the time at normal priority")):
+            p50, p99, top, missed = realtime_floor(ticks, spin)
+            print(f"   the machine's floor, one process only waiting for {ticks:,} deadlines of 1 ms {how}: "
+                  f"lateness p50 {1e3 * p50:.3f} ms, p99 {1e3 * p99:.3f} ms, max {1e3 * top:.1f} ms; missed "
+                  f"{missed} ({missed / ticks:.3%})")
     if not (args.skip_paper or args.quick):
         with tempfile.TemporaryDirectory() as out:
             started = time.monotonic()

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import abc
 import errno
-import math
 import os
 import select
 import socket as _socket
@@ -441,7 +440,7 @@ class HostLink(Link):
             payload = self._spin(min(wait, self.spin_s)) if self.spin_s > 0 else b""
             if payload:
                 break
-            payload = relay.step(max(0, math.ceil(wait * 1000.0)), flush=False)
+            payload = relay.step(max(0, int(wait * 1000.0)), flush=False)     # never past the deadline
             if payload:
                 break
             now = time.monotonic()
@@ -467,6 +466,8 @@ class HostLink(Link):
                 self._spin_misses = 0
                 return payload
             if time.monotonic() >= end:
+                if budget < self.spin_s:              # a shorter wait than the budget: nothing learnt
+                    return b""
                 self._spin_misses += 1
                 if self._spin_misses >= self.SPIN_GIVE_UP:
                     self._spin_misses = 0

@@ -208,14 +208,16 @@ def run_limits(cfg: RunConfig, inproc: InProcess | None = None) -> dict:
             "v_cutout": cal.get("logic", {}).get("v_cutout_mps")}
 
 
-def recorder_process(inproc: InProcess | None) -> bool:
+def recorder_process(inproc: InProcess | None, realtime: bool = False) -> bool:
     """Where the recorder runs: beside an in-process run (MIL: its loop keeps one core busy, the writer gets the
-    other), inside the plant node's process when the nodes are processes of their own (four busy processes share
-    the cores already). ABS_HIL_RECORDER=process|inprocess overrides it (developers)."""
+    other) and beside a real-time plant (its batched work, e.g. the bus load's vectorised count every 10,000
+    frames, would stop the plant's clock for tens of ms); inside the plant node's process in a lockstep run of
+    processes (three busy processes share the cores already). ABS_HIL_RECORDER=process|inprocess overrides it
+    (developers)."""
     choice = os.environ.get("ABS_HIL_RECORDER")
     if choice in ("process", "inprocess"):
         return choice == "process"
-    return inproc is not None
+    return inproc is not None or realtime
 
 
 def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str],
@@ -250,7 +252,7 @@ def make_plant_node(cfg: RunConfig, db: BusDatabase, log_channels: dict[str, str
     files = inproc is None or inproc.write_files
     out = Path(cfg.out)
     keys = secoc_keys(cfg)
-    if files and recorder_process(inproc):
+    if files and recorder_process(inproc, cfg.realtime):
         from tools.nodes.writer import RecorderPipe
 
         recorder = RecorderPipe({"dbc": str(db.path), "log_path": out / cfg.log_name, "signals_path": out / "signals.csv",
