@@ -1,6 +1,7 @@
 """The default bus hosted in a node's process (tools.canbus.HostLink, how a lockstep `abs-hil run` runs it): the
 clients see the host's frames and each other's in one total order, frames between clients are not held back
-beyond HostLink.LAZY_FLUSH_S, and a bus that the run's nodes do not join fails with one clear message."""
+beyond HostLink.LAZY_FLUSH_S, a node's acceptance filter drops only other nodes' known frames, and a bus that the
+run's nodes do not join fails with one clear message."""
 from __future__ import annotations
 
 import threading
@@ -9,7 +10,7 @@ import time
 import can
 import pytest
 
-from tools.canbus import LOCAL_INTERFACE, BusFailure, HostLink
+from tools.canbus import LOCAL_INTERFACE, BusFailure, BusSpec, HostLink, open_link
 from tools.errors import UserError
 
 
@@ -84,3 +85,25 @@ def test_hosting_on_a_path_in_use_is_a_user_error(host):
     _link, path = host
     with pytest.raises(UserError, match="cannot host the default bus"):
         HostLink(path, ["brake"])
+
+
+def test_the_acceptance_filter_drops_only_other_nodes_known_frames(host):
+    link, path = host
+    waiter = threading.Thread(target=link.wait_for_clients, args=(1, 5.0))
+    waiter.start()
+    node = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": path})})
+    waiter.join()
+    try:
+        node.set_acceptance_filter(frozenset({0x100, 0x110}))      # known, but another node's
+        link.send([("brake", 0x100, b"\x01"), ("brake", 0x0A0, b"\x02"), ("brake", 0x110, b"\x03"),
+                   ("brake", 0x100 | 0x80000000, b"\x04"),           # extended id 0x100: not the known frame
+                   ("brake", 0x100 | 0x20000000, b"")])              # an error frame
+        got = []
+        deadline = time.monotonic() + 2.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            got.extend(node.recv(0.1))
+        assert [(f.arbitration_id, f.is_extended, f.is_error) for f in got] == [
+            (0x0A0, False, False), (0x100, True, False), (0x100, False, True)]
+        assert (node.frames_rx, node.filtered) == (5, 2), "every frame counts as received, the dropped ones too"
+    finally:
+        node.close()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import abc
 import errno
+import math
 import os
 import select
 import socket as _socket
@@ -440,7 +441,7 @@ class HostLink(Link):
             payload = self._spin(min(wait, self.spin_s)) if self.spin_s > 0 else b""
             if payload:
                 break
-            payload = relay.step(max(0, int(wait * 1000.0)), flush=False)     # never past the deadline
+            payload = relay.step(max(0, math.ceil(wait * 1000.0)), flush=False)
             if payload:
                 break
             now = time.monotonic()
