@@ -142,14 +142,7 @@ class LocalBus(can.BusABC):
             return self._fill_blocking(timeout)
         deadline = None if timeout is None else time.monotonic() + timeout
         while len(self._buf) < size:
-            try:
-                chunk = self._sock.recv(1 << 16, _socket.MSG_DONTWAIT)
-            except (BlockingIOError, InterruptedError):
-                chunk = None
-            except OSError as exc:
-                raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
-            if chunk == b"":
-                raise can.CanOperationError("abs-hil bus server closed the connection")
+            chunk = self._read(_socket.MSG_DONTWAIT)
             if chunk:
                 self._buf += chunk
                 continue
@@ -161,7 +154,6 @@ class LocalBus(can.BusABC):
                 return False
         return True
 
-
     def _fill_blocking(self, timeout: float) -> bool:
         """_fill for a long wait (a lockstep node between ticks): one blocking recv bounded by the socket's
         SO_RCVTIMEO (kernel resolution: a jiffy) instead of a try, a select and a recv per wake-up."""
@@ -172,19 +164,24 @@ class LocalBus(can.BusABC):
             self._rcvtimeo = timeout
         deadline = time.monotonic() + timeout
         while len(self._buf) < RECORD.size:
-            try:
-                chunk = self._sock.recv(1 << 16)
-            except (BlockingIOError, InterruptedError):
-                chunk = None                           # the receive timeout passed
-            except OSError as exc:
-                raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
-            if chunk == b"":
-                raise can.CanOperationError("abs-hil bus server closed the connection")
+            chunk = self._read()
             if chunk:
                 self._buf += chunk
             elif time.monotonic() >= deadline:
                 return False
         return True
+
+    def _read(self, flags: int = 0) -> bytes | None:
+        """One recv: the bytes that came, or None for none (nothing now, or the receive timeout passed)."""
+        try:
+            chunk = self._sock.recv(1 << 16, flags)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
+        if not chunk:
+            raise can.CanOperationError("abs-hil bus server closed the connection")
+        return chunk
 
 
 BLOCKING_RECV_MIN_S = 0.02    # waits this long or longer block in recv itself (SO_RCVTIMEO); shorter ones select
@@ -341,11 +338,8 @@ class LocalLink(Link):
     def send(self, out, timestamp: float = 0.0) -> None:
         if not out:
             return
-        pack = RECORD.pack
-        chan = self._chan
-        now = timestamp or time.time()
         try:
-            self._bus.send_records(b"".join([pack(now, fid, len(data), 0, chan[bus], data) for bus, fid, data in out]))
+            self._bus.send_records(_records(out, self._chan, timestamp))
         except can.CanError as exc:
             raise BusFailure(f"default bus: send failed: {exc}") from exc
         self.frames_tx += len(out)
@@ -416,10 +410,7 @@ class HostLink(Link):
     def send(self, out, timestamp: float = 0.0) -> None:
         if not out:
             return
-        pack = RECORD.pack
-        chan = self._chan
-        now = timestamp or time.time()
-        self._relay.publish(b"".join([pack(now, fid, len(data), 0, chan[bus], data) for bus, fid, data in out]))
+        self._relay.publish(_records(out, self._chan, timestamp))
         self._pending_since = None
         self.frames_tx += len(out)
 
@@ -488,6 +479,13 @@ class HostLink(Link):
                 os.rmdir(os.path.dirname(os.path.abspath(relay.path)))
             except OSError:
                 pass
+
+
+def _records(out, chan: dict[str, int], timestamp: float) -> bytes:
+    """(bus, id, data) frames as the default bus's records, stamped `timestamp` (0: now)."""
+    pack = RECORD.pack
+    now = timestamp or time.time()
+    return b"".join([pack(now, fid, len(data), 0, chan[bus], data) for bus, fid, data in out])
 
 
 def _frames(payload: bytes, bus_of: dict[int, str], others: frozenset[int]) -> list[Frame]:

@@ -239,6 +239,8 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     if hosted:
         cfg.bus_host = server.path
         cfg.bus_host_clients = len(cfg.controller_roles) + len(extra_roles)
+        for spec in cfg.buses.values():          # the others start with the plant: wait for its socket as long
+            spec["kwargs"]["connect_timeout"] = READY_TIMEOUT_S      # as for a node to get ready
     cfg_path = out / "run_config.json"
     cfg.save(cfg_path)
     nodes: list[NodeProcess] = []
