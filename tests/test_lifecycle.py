@@ -2,6 +2,7 @@
 (SIGKILL included: tools/lifecycle.py), and the bus's temporary folder goes with them."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -72,6 +73,9 @@ def test_sighup_of_the_launcher_stops_the_run_cleanly(tmp_path, stub_controllers
     assert not _alive(children)
     assert not list(tmp.iterdir())
     assert b"Traceback" not in proc.stderr.read()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert {n["name"]: n["exit_code"] for n in summary["nodes"]} == {"plant": 3, "abs": 3, "ema": 3}, \
+        "every node ends as stopped (exit 3), none as failed: the bus the plant hosted closed under the others"
 
 
 @pytest.mark.hil

@@ -327,8 +327,11 @@ def _describe_death(node: NodeProcess) -> str:
 
 
 def _stop_all(nodes: list[NodeProcess]) -> None:
-    for node in nodes:          # plant first: it owns time and the bus log
+    # every node at once (plant first: it owns time and the bus log), so that the controllers are stopping too when
+    # a plant that hosts the bus closes it
+    for node in nodes:
         node.stop()
+    for node in nodes:
         try:
             node.proc.wait(STOP_GRACE_S)
         except subprocess.TimeoutExpired:

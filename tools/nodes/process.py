@@ -22,6 +22,7 @@ from tools.scenario import RunConfig
 
 JOIN_TIMEOUT_S = 60.0     # a hosting plant waits this long for the run's other nodes to join its bus
 HOST_LINGER_S = 2.0       # ... and at the end this long for them to hang up
+STOP_LINGER_S = 0.5       # ... or, stopped by a signal (the others get one too), this long
 
 
 def stats_path(out: Path, role: str) -> Path:
@@ -71,7 +72,11 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             node = build.make_controller_node(role, cfg, db)
             link = open_link({b: cfg.bus_spec(b) for b in node.buses})
             announce()
-            engine.run_controller(node, link, cfg.realtime, lambda: stop["flag"], stats)
+            try:
+                engine.run_controller(node, link, cfg.realtime, lambda: stop["flag"], stats)
+            except BusFailure:
+                if not stop["flag"]:
+                    raise                   # else: stopped, and the plant that hosted the bus has closed it
         stats["interrupted"] = stop["flag"]
     except Exception as exc:
         from tools.nodes.controller_node import PlannedFault
@@ -91,9 +96,9 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
         stats["cpu_time_s"] = round(time.process_time(), 3)
         stats["peak_rss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         if isinstance(link, HostLink):
-            # the others answer the stop tick and hang up before the bus goes (not after a stop signal: the
-            # launcher stops them next)
-            link.close(HOST_LINGER_S if node is not None and node.stop_sent and not stop["flag"] else 0.0)
+            # the others answer the stop tick and hang up before the bus goes (after a stop signal, which the
+            # launcher sends them too, a shorter wait)
+            link.close(HOST_LINGER_S if node is not None and node.stop_sent and not stop["flag"] else STOP_LINGER_S)
         elif link is not None:
             link.close()
         if out.is_dir():
