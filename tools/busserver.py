@@ -69,6 +69,8 @@ class BusRelay:
             self.host.channels = frozenset(_channel_id(self.channel_ids, n.encode()) for n in own)
             self.host.hello_done = True
         self._pending: set[_Client] = set()     # clients with records waiting in their outbuf
+        self._targets: list[_Client] = []       # who may receive a client's records: the clients and the host
+        self._update_targets()
 
     @property
     def members(self) -> int:
@@ -97,6 +99,7 @@ class BusRelay:
                 conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
                 clients[conn.fileno()] = _Client(conn)
                 self.poller.register(conn, select.POLLIN)
+                self._update_targets()
                 continue
             client = clients.get(fd)
             if client is None:
@@ -127,7 +130,7 @@ class BusRelay:
                     continue
                 chunk = bytes(client.inbuf[:usable])
                 del client.inbuf[:usable]
-            _relay(client, chunk, self._targets(), self._pending)
+            _relay(client, chunk, self._targets, self._pending)
         host = self.host
         if host is not None:
             self._pending.discard(host)
@@ -154,10 +157,8 @@ class BusRelay:
         while pending:
             self._flush(pending.pop())
 
-    def _targets(self):
-        if self.host is None:
-            return self.clients.values()
-        return [*self.clients.values(), self.host]
+    def _update_targets(self) -> None:
+        self._targets = [*self.clients.values(), *((self.host,) if self.host is not None else ())]
 
     def _flush(self, client: _Client) -> None:
         if client.sock is None:                   # the host: its records are returned by step
@@ -173,11 +174,13 @@ class BusRelay:
             client.sock.close()
         self._pending.discard(client)
         del self.clients[fd]
+        self._update_targets()
 
     def close(self) -> None:
         for client in self.clients.values():
             client.sock.close()
         self.clients.clear()
+        self._update_targets()
         self.listener.close()
         try:
             os.unlink(self.path)

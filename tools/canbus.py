@@ -331,7 +331,7 @@ class LocalLink(Link):
         self.log_channels = {b: b for b in buses}
         self._chan = {b: bus.channel_ids[b] for b in buses}
         self._bus_of = {i: b for b, i in self._chan.items()}
-        self._others: frozenset[int] = frozenset()
+        self._others = _NO_FILTER
         self.frames_tx = 0
         self.frames_rx = 0
 
@@ -392,7 +392,6 @@ class HostLink(Link):
         self._chan = {b: self._relay.channel_ids[b.encode()] for b in buses}
         self._bus_of = {i: b for b, i in self._chan.items()}
         self._pending_since: float | None = None
-        self.spin_s = self.SPIN_S
         self._spin_misses = 0
         self._spin_rest = 0
         self.frames_tx = 0
@@ -429,7 +428,7 @@ class HostLink(Link):
                     self._pending_since = None
                 else:
                     wait = min(wait, due)
-            payload = self._spin(min(wait, self.spin_s)) if self.spin_s > 0 else b""
+            payload = self._spin(min(wait, self.SPIN_S))
             if payload:
                 break
             payload = relay.step(max(0, math.ceil(wait * 1000.0)), flush=False)
@@ -438,7 +437,7 @@ class HostLink(Link):
             now = time.monotonic()
             if now >= deadline:
                 return []
-        frames = _frames(payload, self._bus_of, frozenset())
+        frames = _frames(payload, self._bus_of, _NO_FILTER)
         self.frames_rx += len(frames)
         return frames
 
@@ -458,7 +457,7 @@ class HostLink(Link):
                 self._spin_misses = 0
                 return payload
             if time.monotonic() >= end:
-                if budget < self.spin_s:              # a shorter wait than the budget: nothing learnt
+                if budget < self.SPIN_S:              # a shorter wait than the budget: nothing learnt
                     return b""
                 self._spin_misses += 1
                 if self._spin_misses >= self.SPIN_GIVE_UP:
@@ -479,6 +478,9 @@ class HostLink(Link):
                 os.rmdir(os.path.dirname(os.path.abspath(relay.path)))
             except OSError:
                 pass
+
+
+_NO_FILTER: frozenset[int] = frozenset()
 
 
 def _records(out, chan: dict[str, int], timestamp: float) -> bytes:
