@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 ECHO = """
 import sys
 from tools.canbus import BusSpec, LOCAL_INTERFACE, open_link
-link = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": sys.argv[1]})})
+link = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": sys.argv[1]})}, node="echo")
 print("ready", flush=True)
 while True:
     frames = link.recv(5.0)
@@ -95,7 +95,7 @@ def host_ping_pong(n: int) -> float:
         link = HostLink(path, ["brake"])
         echo = subprocess.Popen([sys.executable, "-c", ECHO, path], stdout=subprocess.PIPE, cwd=ROOT)
         try:
-            link.wait_for_clients(1, 30.0)
+            link.wait_for_nodes({"echo": echo.pid}, 30.0)       # it names itself, as a bench node does
             echo.stdout.readline()
             out = [("brake", 0x100, b"\x01\x02\x03\x04")]
 

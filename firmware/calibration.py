@@ -11,7 +11,8 @@ inside a controller step.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from contextlib import contextmanager
+from typing import Any, Iterator, Mapping
 
 
 class CalibrationError(ValueError):
@@ -19,6 +20,37 @@ class CalibrationError(ValueError):
 
 
 _MISSING = object()
+_recorders: list[dict] = []
+
+
+@contextmanager
+def recording_checks() -> Iterator[dict]:
+    """Collect every numeric key the validation checks while the block runs (a make-time conversion such as
+    make_abs), as {key: Check}: the limits the ECU's symbol table gives its characteristics, so that the
+    validation stays their one source."""
+    found: dict[str, Check] = {}
+    _recorders.append(found)
+    try:
+        yield found
+    finally:
+        _recorders.remove(found)
+
+
+class Check:
+    """One validated key: `kind` "num" | "integer" | "flag", its limits (None: unbounded), open ends, the value
+    it had (or its default)."""
+
+    __slots__ = ("kind", "lo", "hi", "lo_open", "hi_open", "value")
+
+    def __init__(self, kind: str, lo, hi, lo_open: bool, hi_open: bool, value) -> None:
+        self.kind, self.lo, self.hi, self.lo_open, self.hi_open, self.value = kind, lo, hi, lo_open, hi_open, value
+
+
+def _note(key: str, check: Check) -> None:
+    for found in _recorders:
+        old = found.get(key)
+        if old is None or (old.lo is None and old.hi is None):     # a repeated read without limits keeps them
+            found[key] = check
 
 
 def make_time(fn):
@@ -60,12 +92,16 @@ class Cal:
         if (lo is not None and (v < lo or (lo_open and v == lo))) or \
            (hi is not None and (v > hi or (hi_open and v == hi))):
             raise CalibrationError(f"{self.source}: key '{key}' must be in {rng}, got {v!r}")
+        if _recorders:
+            _note(key, Check("num", lo, hi, lo_open, hi_open, float(v)))
         return float(v)
 
     def integer(self, key: str, lo: int, hi: int, default: Any = _MISSING) -> int:
         v = self.raw(key, default)
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
             raise CalibrationError(f"{self.source}: key '{key}' must be an integer in [{lo}, {hi}], got {v!r}")
+        if _recorders:
+            _note(key, Check("integer", lo, hi, False, False, v))
         return v
 
     def choice(self, key: str, allowed: tuple[str, ...], default: Any = _MISSING) -> str:
@@ -78,6 +114,8 @@ class Cal:
         v = self.raw(key, default)
         if not isinstance(v, bool):
             raise CalibrationError(f"{self.source}: key '{key}' must be true or false, got {v!r}")
+        if _recorders:
+            _note(key, Check("flag", 0, 1, False, False, v))
         return v
 
     def table(self, key: str) -> Mapping[str, Any]:

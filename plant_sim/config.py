@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping, Sequence
 
-from plant_sim.tyre import PRESETS, Runway, RunwaySegment, peak
+from plant_sim.tyre import PRESETS, Runway, RunwaySegment, peak, scaled
 
 
 class ConfigError(ValueError):
@@ -46,6 +46,20 @@ class SensorConfig:
 
 
 SENSOR_NAMES = tuple(f.name for f in fields(SensorConfig))
+
+
+@dataclass(frozen=True)
+class WheelConfig:
+    """One back wheel where it differs from the nominal (None: the nominal r, I_w), and its tachometer."""
+
+    r: float | None = None          # m, rolling radius (a worn or differently inflated tyre)
+    I_w: float | None = None        # kg m^2
+    mu_scale: float = 1.0           # -, the wheel's adhesion: mu of the runway's curve times this (split mu)
+    omega_bias: float = 0.0         # -, tachometer gain error: it reads (1 + omega_bias) x omega
+    omega_noise: float = 0.0        # -, tachometer noise, 1 sigma relative to the reading (Gaussian, seeded)
+
+
+WHEEL_FIELDS = tuple(f.name for f in fields(WheelConfig))
 
 
 @dataclass(frozen=True)
@@ -91,9 +105,15 @@ class PlantConfig:
     v_eps: float = 0.1            # m/s, slip denominator floor: lambda = (V - w r) / max(V, v_eps)
     wow_threshold: float = 20.0   # N per back wheel, weight-on-wheels threshold
     t_max: float = 600.0          # s, cap of a run "to standstill"
-    # --- runway and sensors ---
+    # --- runway, sensors, per-wheel differences ---
     runway: Runway = field(default_factory=lambda: make_runway("dry"))
     sensors: SensorConfig = field(default_factory=SensorConfig)
+    wheels: tuple[WheelConfig, ...] = ()      # [wheels.<k>] tables, k = 1..n; () = every wheel nominal
+
+    def wheel(self, k: int) -> WheelConfig:
+        """Back wheel k (0-based) with the nominal r and I_w filled in."""
+        w = self.wheels[k] if k < len(self.wheels) else WheelConfig()
+        return dataclasses.replace(w, r=self.r if w.r is None else w.r, I_w=self.I_w if w.I_w is None else w.I_w)
 
     # ---- derived values ----
     @property
@@ -113,7 +133,7 @@ class PlantConfig:
         return w * self.b / (self.a + self.b), w * self.a / (self.n * (self.a + self.b))
 
 
-SCALAR_KEYS = tuple(f.name for f in fields(PlantConfig) if f.name not in ("runway", "sensors"))
+SCALAR_KEYS = tuple(f.name for f in fields(PlantConfig) if f.name not in ("runway", "sensors", "wheels"))
 INT_KEYS = {"n"}
 
 # key -> (lower bound, strict) for validation
@@ -163,7 +183,10 @@ def parse_runway_spec(spec: str) -> list[tuple[float, str]]:
     return out
 
 
-def make_runway(spec: "str | Sequence[tuple[float, str]] | Runway", coeffs: Mapping[str, Any] | None = None) -> Runway:
+def make_runway(spec: "str | Sequence[tuple[float, str]] | Runway", coeffs: Mapping[str, Any] | None = None,
+                mu_star_scale: float = 1.0, lambda_star_scale: float = 1.0) -> Runway:
+    """A runway from a preset, segments or custom coefficients; every segment's peak scaled by the two factors
+    (`plant_sim.tyre.scaled`)."""
     if isinstance(spec, Runway):
         return spec
     if isinstance(spec, str):
@@ -178,14 +201,19 @@ def make_runway(spec: "str | Sequence[tuple[float, str]] | Runway", coeffs: Mapp
         raise ConfigError(f"runway is empty; give a preset name ({preset_list()})")
     if coeffs and len(pairs) > 1:
         raise ConfigError("runway.c1/c2/c3 apply to a single-preset runway only; remove them or the segments")
-    pairs.sort(key=lambda p: p[0])
     if pairs[0][0] != 0.0:
-        raise ConfigError(f"the first runway segment starts at {pairs[0][0]} m; it must start at 0 m")
+        raise ConfigError(f"the first runway segment starts at {pairs[0][0]:g} m; it must start at 0 m")
     for (x0, _), (x1, _) in zip(pairs, pairs[1:]):
         if x1 == x0:
-            raise ConfigError(f"two runway segments start at {x0} m; give each segment its own start distance")
+            raise ConfigError(f"two runway segments start at {x0:g} m; give each segment its own start distance")
+        if not x1 > x0:
+            raise ConfigError(f"runway segments must start at increasing distances, but {x1:g} m follows {x0:g} m: "
+                              "write them in order along the runway (e.g. dry,200:icy,300:dry)")
     segs = tuple(make_segment(x, nm, coeffs) for x, nm in pairs)
-    return Runway(segs)
+    if mu_star_scale == 1.0 and lambda_star_scale == 1.0:
+        return Runway(segs)
+    return Runway(tuple(scaled(s, mu_star_scale, lambda_star_scale) for s in segs), (mu_star_scale, lambda_star_scale),
+                  segs)
 
 
 def _num(v: Any, key: str) -> float:
@@ -217,11 +245,15 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 _SENSOR_FIELDS = tuple(f.name for f in fields(SensorChannel))
 _RUNWAY_KEYS = ("runway.preset", "runway.c1", "runway.c2", "runway.c3", "runway.segments")
+# the runway's dispersion (kept when a run names its runway: they scale whatever surface it has)
+_RUNWAY_SCALES = ("runway.mu_star_scale", "runway.lambda_star_scale")
+SCALE_RANGE = (0.2, 5.0)
 
 
 def _known_keys_hint() -> str:
-    return ("top-level keys are " + ", ".join(SCALAR_KEYS) + "; tables [runway] (preset, c1, c2, c3, segments) and "
-            "[sensors.<" + "|".join(SENSOR_NAMES) + ">] (" + ", ".join(_SENSOR_FIELDS) + ")")
+    return ("top-level keys are " + ", ".join(SCALAR_KEYS) + "; tables [runway] (preset, c1, c2, c3, segments, "
+            "mu_star_scale, lambda_star_scale), [sensors.<" + "|".join(SENSOR_NAMES) + ">] ("
+            + ", ".join(_SENSOR_FIELDS) + ") and [wheels.<k>] (k = 1..n: " + ", ".join(WHEEL_FIELDS) + ")")
 
 
 def build_config(values: Mapping[str, Any]) -> PlantConfig:
@@ -229,11 +261,23 @@ def build_config(values: Mapping[str, Any]) -> PlantConfig:
     scal: dict[str, Any] = {}
     sens: dict[str, dict[str, Any]] = {}
     run: dict[str, Any] = {}
+    wheels: dict[int, dict[str, float]] = {}
+    scales = {"mu_star_scale": 1.0, "lambda_star_scale": 1.0}
     for key, v in values.items():
         if key in SCALAR_KEYS:
             scal[key] = _int(v, key) if key in INT_KEYS else _num(v, key)
         elif key in _RUNWAY_KEYS:
             run[key.split(".", 1)[1]] = v
+        elif key in _RUNWAY_SCALES:
+            scales[key.split(".", 1)[1]] = f = _num(v, key)
+            if not SCALE_RANGE[0] <= f <= SCALE_RANGE[1]:
+                raise ConfigError(f"{key} = {f} is not physical; use a factor in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}]")
+        elif key.startswith("wheels."):
+            parts = key.split(".")
+            if len(parts) != 3 or not parts[1].isdigit() or parts[2] not in WHEEL_FIELDS:
+                raise ConfigError(f"unknown configuration key {key!r}; wheel keys are wheels.<k>.<"
+                                  + "|".join(WHEEL_FIELDS) + "> with k = 1..n")
+            wheels.setdefault(int(parts[1]), {})[parts[2]] = _num(v, key)
         elif key == "runway" and isinstance(v, str):  # shorthand: runway = "dry" or "dry,400:icy"
             pairs = parse_runway_spec(v)
             if len(pairs) == 1:
@@ -260,10 +304,10 @@ def build_config(values: Mapping[str, Any]) -> PlantConfig:
     if "segments" in run:
         if "preset" in run:
             raise ConfigError("give either runway.preset or runway.segments, not both")
-        runway = make_runway(run["segments"], None)
+        runway = make_runway(run["segments"], None, **scales)
     else:
         coeffs = {k: run[k] for k in ("c1", "c2", "c3") if k in run}
-        runway = make_runway(run.get("preset", "dry"), coeffs)
+        runway = make_runway(run.get("preset", "dry"), coeffs, **scales)
 
     # sensors
     base = SensorConfig()
@@ -278,7 +322,18 @@ def build_config(values: Mapping[str, Any]) -> PlantConfig:
         if not cur.hi > cur.lo:
             raise ConfigError(f"sensors.{ch}: hi = {cur.hi} must be greater than lo = {cur.lo}")
         chans[ch] = cur
-    cfg = PlantConfig(**scal, runway=runway, sensors=SensorConfig(**chans))
+    n = scal.get("n", PlantConfig.n)
+    for k, upd in sorted(wheels.items()):
+        if not 1 <= k <= n:
+            raise ConfigError(f"wheels.{k}: there are n = {n} back wheels; number them 1..{n}")
+        for f, v in upd.items():
+            ok = {"r": v > 0, "I_w": v > 0, "mu_scale": 0 < v <= 5, "omega_bias": -0.5 < v < 0.5,
+                  "omega_noise": 0 <= v < 0.5}[f]
+            if not ok:
+                raise ConfigError(f"wheels.{k}.{f} = {v} is not physical; use r, I_w > 0, 0 < mu_scale <= 5, "
+                                  "|omega_bias| < 0.5, 0 <= omega_noise < 0.5")
+    wheel_cfg = tuple(WheelConfig(**wheels.get(k, {})) for k in range(1, n + 1)) if wheels else ()
+    cfg = PlantConfig(**scal, runway=runway, sensors=SensorConfig(**chans), wheels=wheel_cfg)
 
     # cross-checks
     if cfg.f_f * cfg.h >= cfg.a:
@@ -316,7 +371,7 @@ def load_config(path: str | None = None, runway: "str | Sequence[tuple[float, st
     if overrides:
         values.update(_flatten(overrides))
     if runway is not None:
-        for k in _RUNWAY_KEYS:
+        for k in _RUNWAY_KEYS:                 # the named runway replaces the file's surface, not its dispersion
             values.pop(k, None)
         if isinstance(runway, str):
             pairs = parse_runway_spec(runway)
@@ -360,7 +415,10 @@ def dump_toml(cfg: PlantConfig) -> str:
         lines.append(f"{k} = {_fmt(getattr(cfg, k))}  # {_UNITS.get(k, '')}")
     lines.append("")
     lines.append("[runway]")
-    segs = cfg.runway.segments
+    segs = cfg.runway.base or cfg.runway.segments      # a scaled runway: its surfaces and the factors
+    if cfg.runway.base is not None:
+        lines.append(f"mu_star_scale = {_fmt(cfg.runway.scales[0])}")
+        lines.append(f"lambda_star_scale = {_fmt(cfg.runway.scales[1])}")
     if len(segs) == 1:
         s = segs[0]
         ls, ms = peak(s.c1, s.c2, s.c3)
@@ -381,4 +439,10 @@ def dump_toml(cfg: PlantConfig) -> str:
         lines.append(f"[sensors.{ch}]")
         for k in _SENSOR_FIELDS:
             lines.append(f"{k} = {_fmt(getattr(c, k))}")
+    for k, w in enumerate(cfg.wheels, start=1):
+        lines.append("")
+        lines.append(f"[wheels.{k}]")
+        for f in WHEEL_FIELDS:
+            if getattr(w, f) is not None:
+                lines.append(f"{f} = {_fmt(getattr(w, f))}")
     return "\n".join(lines) + "\n"

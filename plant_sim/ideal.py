@@ -1,4 +1,5 @@
-"""Ideal-braking reference: mu held at mu* of the runway under the aircraft whenever the wheels are loaded.
+"""Ideal-braking reference: mu held at mu* of the runway under the aircraft whenever the wheels are loaded (with
+wheels that differ, as far as the one brake pressure they share allows: `_wheel_sum`).
 
     ideal_stop(cfg, v0) -> (stop_time_s, stop_distance_m)
 
@@ -22,15 +23,30 @@ import math
 from plant_sim.config import PlantConfig
 
 
+def _wheel_sum(cfg: PlantConfig) -> float:
+    """The back wheels' adhesion at the ideal, in units of one wheel at the surface's peak (n when they are alike).
+
+    One EMA brakes every back wheel with the same pressure (docs/model.md, deviation 14), so every wheel gets the same
+    brake torque T: wheel k's force is T / r_k, at most its peak mu* s_k N_b (s_k its mu_scale). The most they can
+    deliver without sliding a wheel is at T* = min_k s_k r_k mu* N_b: sum_k min(T* / r_k, s_k) times mu* N_b. With
+    different tyres or a split mu that is less than every wheel at its own peak (sum s_k)."""
+    if not cfg.wheels:
+        return float(cfg.n)
+    wheels = [cfg.wheel(k) for k in range(cfg.n)]
+    t_star = min(w.mu_scale * w.r for w in wheels)
+    return sum(min(t_star / w.r, w.mu_scale) for w in wheels)
+
+
 def _coefficients(cfg: PlantConfig, mu_star: float, airborne: bool) -> tuple[float, float]:
-    """(alpha, beta) with dv/dt = -(alpha + beta v^2)."""
+    """(alpha, beta) with dv/dt = -(alpha + beta v^2). Each back wheel at its own peak: mu* x its mu_scale."""
     qd = 0.5 * cfg.rho_a * cfg.C_D * cfg.S_D
     if airborne:
         return -cfg.T / cfg.m, qd / cfg.m
     ql = 0.5 * cfg.rho_a * cfg.C_L * cfg.S_L
     af = cfg.a - cfg.f_f * cfg.h
-    share = af / (cfg.n * af + cfg.n * cfg.b + cfg.h * cfg.n * mu_star)     # N_b per newton of net weight
-    k = cfg.f_f * (1.0 - cfg.n * share) + cfg.n * mu_star * share          # retarding force per newton
+    smu = _wheel_sum(cfg) * mu_star                                         # sum of the wheels' mu
+    share = af / (cfg.n * af + cfg.n * cfg.b + cfg.h * smu)                 # N_b per newton of net weight
+    k = cfg.f_f * (1.0 - cfg.n * share) + smu * share                      # retarding force per newton
     return (k * cfg.m * cfg.g - cfg.T) / cfg.m, (qd - k * ql) / cfg.m
 
 
@@ -101,12 +117,12 @@ def ideal_stop(cfg: PlantConfig, v0: float) -> tuple[float, float]:
 
 def _decel(cfg: PlantConfig, v: float, x: float, qd: float, ql: float) -> float:
     seg = cfg.runway.segment_at(x)
-    mus = seg.mu_star
+    smu = _wheel_sum(cfg) * seg.mu_star
     w_eff = max(0.0, cfg.m * cfg.g - ql * v * v)
     af = cfg.a - cfg.f_f * cfg.h
-    nb = w_eff * af / (cfg.n * af + cfg.n * cfg.b + cfg.h * cfg.n * mus)
+    nb = w_eff * af / (cfg.n * af + cfg.n * cfg.b + cfg.h * smu)
     nf = w_eff - cfg.n * nb
-    return (cfg.T - qd * v * v - cfg.f_f * nf - cfg.n * mus * nb) / cfg.m
+    return (cfg.T - qd * v * v - cfg.f_f * nf - smu * nb) / cfg.m
 
 
 def ideal_stop_numeric(cfg: PlantConfig, v0: float, dt: float | None = None) -> tuple[float, float]:

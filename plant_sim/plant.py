@@ -65,8 +65,14 @@ class Plant:
         self.t = 0.0
         self.v_x = float(v0)
         self.x = 0.0
-        w0 = self.v_x / c.r if omega0 is None else float(omega0)
-        self.omega = [w0] * self.n
+        # per wheel (docs/model.md, "Per-wheel differences"): rolling radius, inertia, adhesion scale, tachometer
+        wheels = [c.wheel(k) for k in range(self.n)]
+        self._r = [w.r for w in wheels]
+        self._iw = [w.I_w for w in wheels]
+        self._mu_scale = [w.mu_scale for w in wheels]
+        self._scaled_mu = any(x != 1.0 for x in self._mu_scale)
+        self._tacho = [(w.omega_bias, w.omega_noise) for w in wheels]
+        self.omega = [self.v_x / r if omega0 is None else float(omega0) for r in self._r]
         self.ema = EMA(cfg)
         self._mode_direct = True
         self._p_direct = 0.0     # kg
@@ -87,7 +93,7 @@ class Plant:
                                                                sc.motor_speed))
         self._rng = random.Random(seed)
         chans = [getattr(c.sensors, nm) for nm in SENSOR_NAMES]
-        self._sampled = any(ch.noise_std > 0 or ch.delay > 0 for ch in chans)
+        self._sampled = any(ch.noise_std > 0 or ch.delay > 0 for ch in chans) or any(b or e for b, e in self._tacho)
         self._buf: dict[str, deque] = {}
         if self._sampled:
             raw = self._raw_measurement()
@@ -142,11 +148,10 @@ class Plant:
         """Slip, adhesion, their slopes and the normal loads (Eq 1, 2, 5, 37) at the current state."""
         c = self.cfg
         v = self.v_x
-        r = c.r
         c1, c2, c3 = self._coeffs(self.x)
         d = v if v > c.v_eps else c.v_eps
         lam, mu, dmu = [], [], []
-        for w in self.omega:
+        for w, r in zip(self.omega, self._r):
             la = (v - w * r) / d
             if la > 1.0:
                 la, s = 1.0, 0.0
@@ -164,6 +169,9 @@ class Plant:
             lam.append(la)
             mu.append(m_)
             dmu.append(sl * s if sl > 0.0 else 0.0)   # stabilising slope only, 0 where lambda is clipped
+        if self._scaled_mu:                           # split mu: each wheel's curve scaled
+            mu = [m_ * f for m_, f in zip(mu, self._mu_scale)]
+            dmu = [g * f for g, f in zip(dmu, self._mu_scale)]
         self.slip = lam
         self.mu = mu
         self._dmu = dmu
@@ -204,8 +212,8 @@ class Plant:
     def _mech_step(self, h: float, tb: float, t0: float) -> None:
         c = self.cfg
         v = self.v_x
-        r = c.r
-        iw = c.I_w
+        radii = self._r
+        inertias = self._iw
         bw = c.B_w
         m = c.m
         nb = self.n_b
@@ -223,6 +231,8 @@ class Plant:
         cc = [0.0] * n
         for k in range(n):
             w = omega[k]
+            r = radii[k]
+            iw = inertias[k]
             fw[k] = (mu[k] * nb * r - tb - bw * w) / iw
             g = nb * dmu[k]
             dl_dw = -r / d
@@ -273,7 +283,7 @@ class Plant:
     def _raw_measurement(self) -> dict:
         e = self.ema
         return {
-            "omega": tuple(self.omega),
+            "omega": tuple(w * (1.0 + b) for w, (b, _) in zip(self.omega, self._tacho)),   # tachometer gain errors
             "v_x": self.v_x,
             "pressure": self.p_brake_kg,
             "motor_current": e.i,
@@ -287,11 +297,13 @@ class Plant:
         for nm in SENSOR_NAMES:
             ch = getattr(s, nm)
             val = raw[nm]
-            if ch.noise_std > 0.0:
-                if nm == "omega":
+            if nm == "omega":
+                if ch.noise_std > 0.0:
                     val = tuple(v + rng.gauss(0.0, ch.noise_std) for v in val)
-                else:
-                    val = val + rng.gauss(0.0, ch.noise_std)
+                if any(e for _, e in self._tacho):            # each tachometer's noise, relative to its reading
+                    val = tuple(v + rng.gauss(0.0, e * abs(v)) if e else v for v, (_, e) in zip(val, self._tacho))
+            elif ch.noise_std > 0.0:
+                val = val + rng.gauss(0.0, ch.noise_std)
             self._buf[nm].append(val)
 
     def sensors(self) -> Sensors:

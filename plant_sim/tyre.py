@@ -29,9 +29,12 @@ BURCKHARDT_TABLE: dict[str, tuple[float, float, float]] = {
     "ice": (0.05, 306.39, 0.0),
 }
 
-# Paper §4.2/§4.3 optimum points, and the Burckhardt curve whose shape (c3/c1) each fit keeps.
+# Paper §4.2/§4.3 optimum points, and the Burckhardt curve whose shape (c3/c1) each fit keeps. "wet" (the paper has
+# none): the paper's dry peak moved by Burckhardt's wet/dry asphalt ratios (lambda* 0.131/0.170, mu* 0.801/1.170),
+# with the shape of wet asphalt.
 PAPER_TARGETS: dict[str, tuple[float, float, str]] = {
     "dry": (0.161, 0.746, "dry_asphalt"),
+    "wet": (0.124, 0.511, "wet_asphalt"),
     "icy": (0.054, 0.2068, "snow"),
 }
 
@@ -91,6 +94,8 @@ PRESETS.update(BURCKHARDT_TABLE)
 
 PRESET_NOTES: dict[str, str] = {
     "dry": "paper dry runway: lambda*=0.161, mu*=0.746; shape c3/c1 of Burckhardt dry asphalt",
+    "wet": "the paper's dry runway wet: lambda*=0.124, mu*=0.511 (Burckhardt's wet/dry asphalt ratios); shape of wet "
+           "asphalt",
     "icy": "paper icy runway: lambda*=0.054, mu*=0.2068; shape c3/c1 of Burckhardt snow",
 }
 PRESET_NOTES.update({k: "Burckhardt (1993) table" for k in BURCKHARDT_TABLE})
@@ -104,13 +109,15 @@ LAMBDA_MAX_RATIO = 1.25
 
 @dataclass(frozen=True)
 class RunwaySegment:
-    """From aircraft position x_start (m) onwards the runway has coefficients c1, c2, c3."""
+    """From aircraft position x_start (m) onwards the runway has coefficients c1, c2, c3. `lam_max`: the slip
+    bound of a preset whose curve was scaled (`scaled`), else None (the rule of `lambda_max`)."""
 
     x_start: float
     preset: str
     c1: float
     c2: float
     c3: float
+    lam_max: float | None = None
 
     @property
     def lambda_star(self) -> float:
@@ -122,17 +129,37 @@ class RunwaySegment:
 
     @property
     def lambda_max(self) -> float:
-        """The surface's slip bound (LAMBDA_MAX; 1.25 lambda* for a preset without one or changed coefficients)."""
+        """The surface's slip bound (LAMBDA_MAX; 1.25 lambda* for a preset without one or changed coefficients; a
+        scaled preset's bound scaled with its lambda*)."""
+        if self.lam_max is not None:
+            return self.lam_max
         if self.preset in LAMBDA_MAX and (self.c1, self.c2, self.c3) == tuple(PRESETS[self.preset]):
             return LAMBDA_MAX[self.preset]
         return round(LAMBDA_MAX_RATIO * self.lambda_star, 4)
 
 
+def scaled(seg: RunwaySegment, mu_star_scale: float, lambda_star_scale: float) -> RunwaySegment:
+    """The segment's surface with its peak moved to (lambda* x lambda_star_scale, mu* x mu_star_scale), the shape
+    c3/c1 kept (`fit_burckhardt`: a wetter or drier, more or less grippy instance of the same kind of surface).
+    Its slip bound lambda_max scales with lambda* (the surface's own lambda_max/lambda* ratio kept: 0.2/0.161 for
+    dry, 0.07/0.054 for icy). A curve without a peak (c3 = 0) only has its level scaled."""
+    if mu_star_scale == 1.0 and lambda_star_scale == 1.0:
+        return seg
+    if seg.c3 <= 0.0:
+        return RunwaySegment(seg.x_start, seg.preset, seg.c1 * mu_star_scale, seg.c2, seg.c3, seg.lambda_max)
+    lam, mu = peak(seg.c1, seg.c2, seg.c3)
+    c1, c2, c3 = fit_burckhardt(lam * lambda_star_scale, mu * mu_star_scale, (seg.c1, seg.c2, seg.c3))
+    return RunwaySegment(seg.x_start, seg.preset, c1, c2, c3, seg.lambda_max * lambda_star_scale)
+
+
 @dataclass(frozen=True)
 class Runway:
-    """One or more segments sorted by x_start, the first starting at 0 m (mu-jump scenarios)."""
+    """One or more segments sorted by x_start, the first starting at 0 m (mu-jump scenarios); `scales` (mu*, lambda*)
+    the factors every segment's surface was scaled by (`scaled`), `base` the segments before it (None if unscaled)."""
 
     segments: tuple[RunwaySegment, ...]
+    scales: tuple[float, float] = (1.0, 1.0)
+    base: tuple[RunwaySegment, ...] | None = None
 
     def segment_at(self, x: float) -> RunwaySegment:
         seg = self.segments[0]

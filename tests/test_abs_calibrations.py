@@ -8,7 +8,8 @@ import pytest
 from firmware.abs import make_abs
 from tools.abs_table import calibration, slip_metrics
 from tools.campaign.spec import CampaignError, abs_calibration, parse_campaign
-from tools.closedloop import CAL_DIR, load_calibration
+from tools.closedloop import load_calibration
+from tools.datafiles import folder
 
 PAPER = "calibration/abs-paper.toml"
 
@@ -52,7 +53,7 @@ def test_run_option_selects_the_paper_law(tmp_path, abs_hil):
     """`abs-hil run --abs-calibration calibration/abs-paper.toml`: on ice from 12 m/s the unscheduled barrier
     limit-cycles above lambda_max (0.07) below 10 m/s; the default's scheduled law does not."""
     slips = {}
-    for name, path in (("default", CAL_DIR / "abs.toml"), ("paper", CAL_DIR / "abs-paper.toml")):
+    for name, path in (("default", folder("calibration") / "abs.toml"), ("paper", folder("calibration") / "abs-paper.toml")):
         out = tmp_path / name
         r = abs_hil("run", "--mil", "--runway", "icy", "--speed", "12", "--abs-calibration", path, "--out", out,
                     timeout=300)

@@ -40,6 +40,12 @@ CASES = [
     (["run", "--abs-law", "{binary}:Law"], "--abs-law"),
     (["campaign", "{empty}"], "is empty"), (["campaign", "{binary}"], "not a text file"),
     (["paper", "--out", "{binary}"], "is a file"), (["paper", "--out", "/proc/x"], "cannot write"),
+    # issue 17
+    (["run", "--runway", "dry,300:icy,200:dry"], "increasing distances, but 200 m follows 300 m"),
+    (["run", "--mil", "--runway", "dry,300:icy,200:dry"], "increasing distances"),
+    (["plant", "--runway", "dry,300:icy,200:dry"], "increasing distances"),
+    (["run", "--log-name", "../x.log"], "plain file name"), (["run", "--log-name", "/tmp/x.log"], "plain file name"),
+    (["ema-bench", "--log-name", "sub/x.log"], "plain file name"),
 ]
 
 
@@ -49,7 +55,9 @@ def test_bad_input_is_one_line_and_exit_2_before_anything_starts(abs_hil, tmp_pa
     out = tmp_path / "out"
     if "--out" not in argv:
         argv += ["--out", str(out)]
+    before = sorted(tmp_path.rglob("*"))
     proc = abs_hil(*argv, env={"ABS_HIL_PROGRESS": "0"}, timeout=60)
+    assert sorted(tmp_path.rglob("*")) == before, "the refused command wrote something"
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
     assert "Traceback" not in proc.stderr + proc.stdout
@@ -130,3 +138,52 @@ def _no_progress(monkeypatch):
     monkeypatch.setenv("ABS_HIL_PROGRESS", "0")
     yield
     os.environ.pop("ABS_HIL_PROGRESS_UNUSED", None)
+
+
+def test_busload_of_a_binary_log_is_one_line_before_any_output(abs_hil, tmp_path):
+    for name, content in (("bus.log", BINARY), ("text.log", b"not a bus log\n"), ("bus.blf", b"garbage")):
+        (tmp_path / name).write_bytes(content)
+        proc = abs_hil("busload", "--log", tmp_path / name)
+        assert proc.returncode == 2 and proc.stdout == "", (name, proc.stdout)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "is not a" in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+
+
+RAISING_LAW = """
+class Boom:
+    def init(self):
+        return {"n": 0}
+
+    def step(self, state, inputs):
+        state["n"] += 1
+        if state["n"] > 25:
+            raise ZeroDivisionError("my law divided by zero")
+        return state, {"PRESSURE_CMD": {"PressureCmd": 0}, "ABS_STATUS": {"Mode": 0, "Slip": 0, "SlipRef": 0}}
+"""
+
+
+@pytest.mark.parametrize("mode", [["--mil"], []], ids=["mil", "processes"])
+def test_a_user_law_that_raises_is_one_line_and_a_summary(abs_hil, tmp_path, mode):
+    (tmp_path / "boom.py").write_text(RAISING_LAW)
+    out = tmp_path / "run"
+    proc = abs_hil("run", *mode, "--abs-law", f"{tmp_path / 'boom.py'}:Boom", "--duration", "1", "--out", out)
+    assert proc.returncode == 1, (proc.returncode, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr + proc.stdout, proc.stderr
+    assert lines[0].startswith("run failed: node abs") and "step() raised ZeroDivisionError: my law divided by zero " \
+        "(boom.py, line 9)" in lines[0], lines[0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert "ZeroDivisionError" in summary["failure"]
+    assert {n["name"]: n["exit_code"] for n in summary["nodes"]}["abs"] == 1
+
+
+@pytest.mark.parametrize("argv, needle", [(["run", "--abs", "foo"], "argument --abs: invalid choice"),
+                                          (["run", "--nope"], "unrecognized arguments: --nope"),
+                                          (["bogus"], "invalid choice: 'bogus'"),
+                                          (["campaign"], "required: file")])
+def test_argparse_errors_are_one_line_with_the_help_hint(abs_hil, argv, needle):
+    proc = abs_hil(*argv)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
+    command = "abs-hil" + (f" {argv[0]}" if argv[0] != "bogus" else "")
+    assert lines[0].startswith(f"{command}: error: ") and lines[0].endswith(f"; see {command} --help"), lines[0]

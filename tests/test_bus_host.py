@@ -4,6 +4,7 @@ beyond HostLink.LAZY_FLUSH_S, a node's acceptance filter drops only other nodes'
 run's nodes do not join fails with one clear message."""
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -22,10 +23,13 @@ def host(tmp_path):
 
 
 def join(link: HostLink, path: str, channels: list[str]) -> list[can.BusABC]:
-    """Clients through python-can's factory, as the controller nodes open them, while the host relays."""
-    waiter = threading.Thread(target=link.wait_for_clients, args=(len(channels), 5.0))
+    """Clients through python-can's factory, as the controller nodes open them (each naming its role), while
+    the host relays."""
+    roles = {f"node{i}": None for i in range(len(channels))}
+    waiter = threading.Thread(target=link.wait_for_nodes, args=(roles, 5.0))
     waiter.start()
-    clients = [can.Bus(interface=LOCAL_INTERFACE, channel=ch, socket=path) for ch in channels]
+    clients = [can.Bus(interface=LOCAL_INTERFACE, channel=ch, socket=path, node=role)
+               for ch, role in zip(channels, roles)]
     waiter.join()
     return clients
 
@@ -77,8 +81,8 @@ def test_frames_between_clients_are_not_held_back(host):
 
 def test_a_bus_the_nodes_do_not_join_fails_clearly(host):
     link, _path = host
-    with pytest.raises(BusFailure, match="only 0 of the run's 2 other nodes joined"):
-        link.wait_for_clients(2, 0.3)
+    with pytest.raises(BusFailure, match=r"only 0 of the run's 2 other nodes joined .*\(missing: abs, ema\)"):
+        link.wait_for_nodes({"abs": None, "ema": None}, 0.3)
 
 
 def test_hosting_on_a_path_in_use_is_a_user_error(host):
@@ -89,9 +93,9 @@ def test_hosting_on_a_path_in_use_is_a_user_error(host):
 
 def test_the_acceptance_filter_drops_only_other_nodes_known_frames(host):
     link, path = host
-    waiter = threading.Thread(target=link.wait_for_clients, args=(1, 5.0))
+    waiter = threading.Thread(target=link.wait_for_nodes, args=({"abs": None}, 5.0))
     waiter.start()
-    node = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": path})})
+    node = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": path})}, node="abs")
     waiter.join()
     try:
         node.set_acceptance_filter(frozenset({0x100, 0x110}))      # known, but another node's
@@ -107,3 +111,98 @@ def test_the_acceptance_filter_drops_only_other_nodes_known_frames(host):
         assert (node.frames_rx, node.filtered) == (5, 2), "every frame counts as received, the dropped ones too"
     finally:
         node.close()
+
+
+def connect(link: HostLink, path: str, **kwargs) -> can.BusABC:
+    """One client through python-can's factory, the host relaying (answering its hello) meanwhile."""
+    done = threading.Event()
+
+    def pump():
+        while not done.is_set():
+            link._relay.step(20)
+
+    pumper = threading.Thread(target=pump)
+    pumper.start()
+    try:
+        return can.Bus(interface=LOCAL_INTERFACE, channel="brake", socket=path, **kwargs)
+    finally:
+        done.set()
+        pumper.join()
+
+
+def test_only_the_launched_nodes_count_toward_the_start(host):
+    """A listener (no role), a node of another role and a node with the right role but another pid than the one
+    the launcher started do not let time start; the launched node does."""
+    import os
+
+    link, path = host
+    clients = [connect(link, path), connect(link, path, node="ema")]       # a listener and another node
+    try:
+        with pytest.raises(BusFailure, match=r"only 0 of the run's 1 other nodes .*missing: abs"):
+            link.wait_for_nodes({"abs": None}, 0.3)
+        clients.append(connect(link, path, node="abs"))                      # this process: its pid
+        with pytest.raises(BusFailure, match=r"missing: abs"):
+            link.wait_for_nodes({"abs": os.getpid() + 1}, 0.3)              # the launcher started another
+        link.wait_for_nodes({"abs": os.getpid(), "ema": None}, 2.0)
+        assert link._relay.listeners == 1
+        assert sorted(r for r, _ in link._relay.nodes()) == ["abs", "ema"]
+    finally:
+        for c in clients:
+            c.shutdown()
+
+
+def test_a_listener_that_stops_reading_does_not_stop_the_bus(host, monkeypatch):
+    """Past MAX_BACKLOG behind (after the kernel's socket buffers are full), a client's frames are dropped (an
+    overrun, counted) and the others go on."""
+    from tools import busserver
+
+    monkeypatch.setattr(busserver, "MAX_BACKLOG", 64 * busserver.RECORD.size)
+    link, path = host
+    stalled = connect(link, path)
+    waiter = threading.Thread(target=link.wait_for_nodes, args=({"abs": None}, 5.0))
+    waiter.start()
+    reader = open_link({"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": path})}, node="abs")
+    waiter.join()
+    try:
+        batches, per_batch = 200, 1000          # 4.8 MB: more than both kernel buffers of the stalled client
+        got = 0
+        for k in range(batches):
+            link.send([("brake", 0x10, k.to_bytes(2, "little"))] * per_batch)
+            while len(frames := reader.recv(0.01)):
+                got += len(frames)
+        deadline = time.monotonic() + 5.0
+        while got < batches * per_batch and time.monotonic() < deadline:
+            got += len(reader.recv(0.1))
+        assert got == batches * per_batch, "the reading client lost frames"
+        client = next(c for c in link._relay.clients.values() if c.role is None)
+        assert client.overruns > 0, "the stalled client's backlog was never cut"
+        assert len(client.outbuf) <= 64 * busserver.RECORD.size + per_batch * busserver.RECORD.size
+    finally:
+        stalled.shutdown()
+        reader.close()
+
+
+def test_a_plant_on_a_bus_server_knows_its_nodes_and_listeners_see_only_frames(bus_server):
+    """The roster a hand-started plant asks for: joins and leaves of the bench nodes, the ones already there
+    included; a listener (can.logger's way) never receives a roster record, and a frame sent while the plant
+    waits reaches its first recv."""
+    spec = {"brake": BusSpec(LOCAL_INTERFACE, "brake", None, {"socket": bus_server.path})}
+    early = can.Bus(interface=LOCAL_INTERFACE, channel="brake", socket=bus_server.path, node="ema")
+    plant = open_link(spec, node="plant", roster=True)
+    listener = can.Bus(interface=LOCAL_INTERFACE, channel="brake", socket=bus_server.path)
+    try:
+        assert plant.wait_for_nodes({"ema": None, "abs": None}, 0.3) == ["abs"]
+        late = can.Bus(interface=LOCAL_INTERFACE, channel="brake", socket=bus_server.path, node="abs")
+        assert plant.wait_for_nodes({"ema": None, "abs": None}, 5.0) == []
+        late.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        late.shutdown()
+        deadline = time.monotonic() + 5.0
+        while ("abs", os.getpid()) in plant._bus.nodes and time.monotonic() < deadline:
+            plant.recv(0.05)
+        assert plant.wait_for_nodes({"abs": None}, 0.2) == ["abs"], "a node that left still counts"
+        assert [(f.arbitration_id, f.data) for f in plant.recv(0.0)] in ([], [(0x123, b"\x01")])
+        assert received(listener) == [(0x123, b"\x01")]          # the frame, and no roster record
+    finally:
+        for bus in (early, listener):
+            bus.shutdown()
+        plant.close()

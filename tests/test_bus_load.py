@@ -33,7 +33,7 @@ def test_worst_case_load_per_bus_at_most_half_at_1_mbit():
             assert (m["dlc"], m["cycle_ms"]) == (codec.length, codec.cycle_ms) and codec.bus == bus
             assert m["load"] == pytest.approx(worst_case_bits(codec.length) * 1000 / codec.cycle_ms / BITRATE)
     names = {m["name"] for info in load.values() for m in info["messages"]}
-    assert names == set(DB.by_name)
+    assert names == {c.name for c in DB.cyclic}      # event frames (UDS, XCP): their load is what a tester makes
 
 
 def test_worst_case_load_scales_inversely_with_bitrate():

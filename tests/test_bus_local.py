@@ -163,7 +163,7 @@ def test_server_going_away_is_a_bus_failure_not_a_hang():
         settle()
         server.stop()
         started = time.monotonic()
-        with pytest.raises(BusFailure, match="closed the connection"):
+        with pytest.raises(BusFailure, match="is over; the bus is closed"):     # stopped in order: the END record
             port.recv(5.0)
         assert time.monotonic() - started < 2.0
     finally:

@@ -199,6 +199,32 @@ def test_ctrl_c_then_resume_keeps_finished_scenarios(tmp_path):
     assert summary["counts"]["pass"] == 3
 
 
+def _unfinished_worker(psutil, proc, camp, out):
+    """A worker of the campaign `proc` whose scenario has not finished: a `python -m tools.campaign.worker TASK`
+    child, or a child forked by the campaign's fork server (tools/campaign/forkserver.py; its output goes to the
+    worker.log beside its task.json)."""
+    for child in psutil.Process(proc.pid).children(recursive=True):
+        try:
+            cmd = " ".join(child.cmdline())
+            if child.status() == psutil.STATUS_ZOMBIE:
+                continue
+            if "tools.campaign.worker" in cmd:
+                task_file = Path(child.cmdline()[-1])
+            elif "tools.campaign.forkserver" in cmd and child.ppid() != proc.pid:
+                logs = [f.path for f in child.open_files() if f.path.endswith("worker.log")]
+                if not logs:
+                    continue
+                task_file = Path(logs[0]).with_name("task.json")
+            else:
+                continue
+            task = json.loads(task_file.read_text())
+        except (psutil.Error, OSError, ValueError):
+            continue
+        if not finished_result(out, camp.scenarios[[s.id for s in camp.scenarios].index(task["scenario"]["id"])]):
+            return child
+    return None
+
+
 def test_killed_worker_then_resume(tmp_path):
     psutil = pytest.importorskip("psutil")
     p = write(tmp_path, RESUMABLE)
@@ -206,23 +232,20 @@ def test_killed_worker_then_resume(tmp_path):
     out = tmp_path / "out"
     proc = _start(p, out)
     _wait_finished(camp, out, 1)
-    victim = None
     deadline = time.monotonic() + 30
-    while victim is None and time.monotonic() < deadline:
-        for child in psutil.Process(proc.pid).children():
-            try:
-                cmd = child.cmdline()
-                if child.status() == psutil.STATUS_ZOMBIE or "tools.campaign.worker" not in " ".join(cmd):
-                    continue
-            except psutil.Error:
-                continue
-            task = json.loads(Path(cmd[-1]).read_text())
-            if not finished_result(out, camp.scenarios[[s.id for s in camp.scenarios].index(task["scenario"]["id"])]):
-                victim = child
-        time.sleep(0.05)
-    assert victim is not None
-    time.sleep(0.3)
-    os.kill(victim.pid, signal.SIGKILL)
+    killed_pid = None
+    while killed_pid is None and time.monotonic() < deadline:
+        victim = _unfinished_worker(psutil, proc, camp, out)
+        if victim is None:
+            time.sleep(0.05)
+            continue
+        time.sleep(0.1)
+        try:
+            os.kill(victim.pid, signal.SIGKILL)
+            killed_pid = victim.pid
+        except ProcessLookupError:           # it finished meanwhile: take another
+            continue
+    assert killed_pid is not None
     text, _ = proc.communicate(timeout=120)
     assert proc.returncode == 1, text                         # the killed one is an error, the others ran
     summary = json.loads((out / "summary.json").read_text())

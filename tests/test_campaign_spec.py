@@ -43,7 +43,7 @@ def test_good_file_loads(tmp_path):
 @pytest.mark.parametrize("bad, names", [
     ("runwya = \"dry\"", ["scenario[0] 'dry'", "'runwya'", "did you mean 'runway'"]),
     ("speed = \"fast\"", ["scenario[0] 'dry'", "'speed'", "wrong type", "number"]),
-    ("runway = \"wet\"", ["'runway'", "unknown runway 'wet'", "wet_asphalt"]),
+    ("runway = \"wet_asfalt\"", ["'runway'", "unknown runway 'wet_asfalt'", "wet_asphalt"]),
     ("runway = \"dry,400:snowy\"", ["'runway'", "unknown runway 'snowy'", "snow"]),
     ("abs = \"blf2\"", ["'abs'", "use one of blf, pid"]),
     ("mil = 1", ["'mil'", "true/false"]),
@@ -230,9 +230,14 @@ def test_fault_campaign_is_a_campaign_with_frames_lost_checked_everywhere():
     from tools.faults import INTRUDER_TYPES
 
     for sc in camp.scenarios:
+        # every row checks the ECUs' fault memories; a row without faults drives the UDS server (its tester)
+        assert sc.values["fault_memory"] is not None, sc.id
+        if not sc.values["faults"]:
+            assert sc.values["diag"] and not sc.values["mil"], sc.id
+            continue
         intruder = all(f["type"] in INTRUDER_TYPES for f in sc.values["faults"])
         # the intruder rows in one process (their counts repeat on every run); every other row as processes
-        assert sc.values["faults"] and sc.values["mil"] == intruder, sc.id
+        assert sc.values["mil"] == intruder, sc.id
         assert "frames_lost == 0" in sc.values["criteria"], sc.id
 
 

@@ -164,7 +164,7 @@ def test_bus_log_frames_at_dbc_rates_with_intact_e2e(run_mil):
     by_id: dict[int, list[can.Message]] = {}
     for m in log:
         by_id.setdefault(m.arbitration_id, []).append(m)
-    assert set(by_id) == set(DB.by_id)
+    assert set(by_id) == {c.frame_id for c in DB.cyclic}, "a run without a tester or master sends no service frame"
     for fid, msgs in by_id.items():
         codec = DB.by_id[fid]
         period = codec.cycle_ms
@@ -241,7 +241,7 @@ def test_signals_csv_also_for_asc_and_blf_logs(run_mil_other_log):
 # ------------------------------------------------------------------------------------------ CSVs
 def test_signals_csv_one_row_per_tick_with_message_signal_columns(run_mil):
     header, rows = csv_rows(run_mil / "signals.csv")
-    expected = [f"{c.name}.{s}" for c in sorted(DB.by_id.values(), key=lambda c: c.frame_id)
+    expected = [f"{c.name}.{s}" for c in DB.cyclic
                 if c.name not in TICK_MESSAGES.values() for s in c.signal_names + (("Counter",) if c.e2e else ())]
     assert header[:2] == ["t", "tick"] and sorted(header[2:]) == sorted(expected)
     assert len(rows) == TICKS

@@ -16,14 +16,30 @@ def test_generated_signal_formats_match_the_dbc():
 
 
 def test_every_frame_is_classic_can_with_a_cycle_time_and_a_bus():
-    for codec in DB.by_id.values():
+    for codec in DB.cyclic:
         assert codec.length <= 8 and codec.frame_id <= 0x7FF
         assert codec.cycle_ms > 0, codec.name
         assert codec.bus in ("brake", "actuator")
 
 
+def test_ecu_service_frames_are_event_frames_of_8_bytes_below_every_control_frame():
+    """The UDS (ISO-TP) and XCP identifiers: 8-byte padded event frames on the brake bus, one request/response
+    pair per ECU for each protocol plus the functional and broadcast ids, all of lower priority (higher id) than
+    every cyclic frame, so that a tester or master never delays the control loop's frames in arbitration."""
+    services = [c for c in DB.by_id.values() if c.service is not None]
+    for codec in services:
+        assert codec.length == 8 and codec.cycle_ms == 0 and codec.bus == "brake" and not codec.e2e, codec.name
+        assert codec.message.send_type == "Event"
+    assert min(c.frame_id for c in services) > max(c.frame_id for c in DB.cyclic)
+    for ecu in ("ABS", "EMA"):
+        kinds = sorted(c.service for c in DB.services_of(ecu))
+        assert kinds == ["UdsFunctionalRequest", "UdsPhysicalRequest", "UdsResponse", "XcpBroadcast", "XcpCmd",
+                         "XcpRes"], (ecu, kinds)
+    assert {c.name for c in DB.services_of("ABS")}.isdisjoint(c.name for c in DB.sent_by("ABS") + DB.received_by("ABS"))
+
+
 def test_safety_relevant_frames_carry_counter_and_crc_in_profile2_layout():
-    for codec in DB.by_id.values():
+    for codec in DB.cyclic:
         if codec.name.startswith("SIM_TICK"):
             continue
         assert codec.e2e, codec.name

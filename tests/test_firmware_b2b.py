@@ -13,7 +13,8 @@ import firmware.ema as fe
 from design_models.abs import AbsDesign
 from design_models.ema import EmaDesign
 from firmware import signal_formats as sf
-from tools.closedloop import CAL_DIR, ema_bench, encode, load_calibration, simulate
+from tools.closedloop import ema_bench, encode, load_calibration, simulate
+from tools.datafiles import folder
 
 ABS_RUN_BOUND_KG = {"blf": 0.25, "pid": 2.5}   # pid: the open-loop replay integrates quantisation differences
 ABS_STEP_BOUND_KG = 0.1
@@ -60,7 +61,7 @@ STARTS = {"72mps-12s": (72.0, 12.0), "30mps-stop": (30.0, None)}
 def test_abs_recorded(runway, variant, calibration, start):
     """Both calibrations (speed-scheduled laws, the paper's unscheduled ones) on the same recorded inputs."""
     rec_a, _ = recorded(runway, *STARTS[start])
-    cal = load_calibration("abs", CAL_DIR / calibration, overrides={"variant": variant, "runway": runway})
+    cal = load_calibration("abs", folder("calibration") / calibration, overrides={"variant": variant, "runway": runway})
     f, d = fa.make_abs(cal), AbsDesign(cal)
     sf_, sd = f.init(), d.init()
     worst = 0.0

@@ -2,27 +2,47 @@
 and a failure after partial work says how to continue."""
 from __future__ import annotations
 
+import fcntl
 import io
+import os
+import struct
+import termios
 
 import pytest
 
 from tools import progress
 
 
-class Tty(io.StringIO):
-    def isatty(self) -> bool:
-        return True
+@pytest.fixture
+def terminal():
+    """A pseudo-terminal (stderr of a command in `script`, an ssh session without a size) and its width setter."""
+    master, slave = os.openpty()
+    stream = os.fdopen(slave, "w")
+
+    def width(columns: int):
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, columns, 0, 0))
+        return stream
+
+    yield width
+    stream.close()
+    os.close(master)
 
 
-def test_progress_is_on_only_on_a_terminal_and_off_with_quiet(monkeypatch):
+def test_progress_is_on_only_on_a_terminal_and_off_with_quiet(monkeypatch, terminal):
     monkeypatch.delenv(progress.ENV, raising=False)
     assert progress.mode(stream=io.StringIO()) is None
-    assert progress.mode(stream=Tty()) == "bar"
-    assert progress.mode(quiet=True, stream=Tty()) is None
+    assert progress.mode(stream=terminal(100)) == "bar"
+    assert progress.mode(quiet=True, stream=terminal(100)) is None
     monkeypatch.setenv(progress.ENV, "0")
-    assert progress.mode(stream=Tty()) is None
+    assert progress.mode(stream=terminal(100)) is None
     monkeypatch.setenv(progress.ENV, "plain")
     assert progress.mode(stream=io.StringIO()) == "plain"
+
+
+def test_a_terminal_that_reports_no_width_gets_plain_lines(monkeypatch, terminal):
+    """tqdm draws nothing on 0 columns: plain lines instead."""
+    monkeypatch.delenv(progress.ENV, raising=False)
+    assert progress.mode(stream=terminal(0)) == "plain"
 
 
 def test_plain_progress_names_simulated_time_real_time_factor_and_eta(monkeypatch, tmp_path):

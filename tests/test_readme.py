@@ -4,12 +4,14 @@ Every ```sh block of README.md is run as one bash script (set -e) in a clone of 
 order, with this environment's `python` and `abs-hil` first on PATH, and must exit 0 and leave the outputs it
 promises (OUTPUTS below: a block without an entry fails the test, so a new README command needs one). Not run:
 the README's test command (it is this suite) and the native SocketCAN block (root and a kernel with CAN;
-tests/test_vcan.py runs its `abs-hil run -i socketcan` and candump in the VM); the VM block runs where the VM
-can boot (CI), else it is skipped with the reason. The ```python block (the pytest fixture example) runs as a
+tests/test_vcan.py runs its `abs-hil run -i socketcan` and candump in the VM), the VM block (tests/test_vcan.py
+boots its VM through that same `abs-hil vm` command) and `bench_bus.py` (6.5 min of timing; tests/test_benchmarks.py
+runs its --quick); the can-utils block (log2asc) is skipped with the reason where can-utils is not installed (the
+README marks it optional with its install command). The ```python block (the pytest fixture example) runs as a
 test file of its own. `test_first_install_*` checks what the README's first command installs: a fresh venv
 with `pip install -e .` only (no extras) runs the commands that need plots.
 
-Runs about 15 minutes on the 2-core CI machine (the paper campaign, the fault campaign and the icy stop are
+Runs about 5 minutes on the 2-core CI machine (the paper campaign, the fault campaign and the icy stop are
 most of it).
 """
 from __future__ import annotations
@@ -17,8 +19,10 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -28,7 +32,7 @@ README = ROOT / "README.md"
 
 pytestmark = [pytest.mark.readme, pytest.mark.slow,
               pytest.mark.skipif(not os.environ.get("ABS_HIL_README"),
-                                 reason="the README's commands take ~15 min: set ABS_HIL_README=1 (CI does)")]
+                                 reason="the README's commands take ~5 min: set ABS_HIL_README=1 (CI does)")]
 
 # first line of each ```sh block -> the files (relative to the clone) it must leave, and text its output must hold
 OUTPUTS: dict[str, tuple[list[str], list[str]]] = {
@@ -38,23 +42,40 @@ OUTPUTS: dict[str, tuple[list[str], list[str]]] = {
     "abs-hil run --runway icy --out runs/icy": (
         ["runs/icy/summary.json", "runs/bench-sine/pid/summary.json", "runs/bench-sine/pftsmc/summary.json",
          "runs/plant-dry.csv"], ["rms_error_kg", "brake"]),
+    "abs-hil run --duration 5 --bus-socket /tmp/abs-run.sock --out runs/observed & run=$!": (
+        ["runs/observed/bus.log", "runs/observed-live.log"], ["Connected to LocalBus", "is over"]),
+    "abs-hil a2l --ecu abs --out runs/abs.a2l": (
+        ["runs/abs.a2l", "runs/xcp/summary.json", "runs/xcp/calibration-abs.toml", "runs/xcp-slip.csv"],
+        ["blf.k1: 60.0 -> 45.0", "samples of 2 measurement(s)"]),
     "abs-hil bus-server /tmp/abs-hil.sock & server=$!": (
         ["runs/hand/bus.log", "runs/hand/plant.csv", "runs/hand/node-abs.json", "runs/hand/node-ema.json"],
         ["default bus serving on /tmp/abs-hil.sock", '"name": "plant"']),
-    "abs-hil vm --rwdir runs --timeout 1200 -- abs-hil run -i socketcan -c vcan0 --duration 1 --out runs/vm": (
-        ["runs/vm/bus.log", "runs/vm/summary.json"], ["on socketcan"]),
     "python -m can.player -i virtual --ignore-timestamps runs/dry/bus.log": (
-        ["runs/dry/decoded.txt", "runs/dry/plot.png", "runs/dry/bus-can-utils.asc", "runs/dry/bus-logconvert.blf"],
-        []),
+        ["runs/dry/decoded.txt", "runs/dry/plot.png", "runs/dry/bus-logconvert.blf"], []),
+    "log2asc -I runs/dry/bus.log -O runs/dry/bus-can-utils.asc brake actuator": (
+        ["runs/dry/bus-can-utils.asc"], []),
     "abs-hil paper --out runs/paper": (
         ["runs/paper/fig8.png", "runs/paper/fig9.png", "runs/paper/fig10.png", "runs/paper/fig11.png",
          "runs/paper/table.md", "runs/faults/report.md", "runs/faults/junit.xml", "runs/fuzz/bus.log"],
         ["paper: 19 runs", "campaign faults", "-> OK"]),
-    "python benchmarks/bench_plant.py": ([], ["steps/s", "ticks/s"]),
+    "python benchmarks/bench_plant.py": ([], ["plant steps/s", "us/step"]),
+    "abs-hil run --speed 8 --duration 30 --bus-socket /tmp/abs-diag.sock --out runs/diag -q & run=$!": (
+        ["runs/diag/nvm-abs.json", "runs/diag/nvm-ema.json"],
+        ["F195 software_version: EMA-FW 01.00.00", "0101 ABS_STATUS.Mode", "0 DTC(s) with status & 0x08"]),
 }
+# blocks that need a program pip does not install: skipped with the reason where it is missing (CI installs it)
+NEEDS = {"log2asc -I runs/dry/bus.log -O runs/dry/bus-can-utils.asc brake actuator":
+         ("log2asc", "can-utils is not installed (the README marks it optional: sudo apt-get install -y can-utils; "
+                     ".ci/setup-vcan.sh installs it)")}
 NOT_RUN = {
     "pip install -e '.[test]' && python -m pytest -q -rs": "the README's test command: this suite",
     "sudo modprobe vcan": "root and a kernel with CAN; tests/test_vcan.py runs these commands in the VM",
+    # a second VM boot (~4 min) for what the first already runs: tests/test_vcan.py boots through `abs-hil vm`
+    # itself and runs `abs-hil run -i socketcan -c vcan0` (and candump) in it
+    "abs-hil vm --rwdir runs --timeout 1200 -- abs-hil run -i socketcan -c vcan0 --duration 1 --out runs/vm":
+        "tests/test_vcan.py boots the VM with this command and runs abs-hil run on vcan0 in it",
+    # ~6.5 min of timing (a 60 s real-time run, the paper's campaign): tests/test_benchmarks.py runs its --quick
+    "python benchmarks/bench_bus.py": "tests/test_benchmarks.py runs it with --quick (the same steps, shorter)",
 }
 
 
@@ -80,10 +101,24 @@ def clone(tmp_path_factory) -> Path:
 
 
 def run_block(clone: Path, script: str, timeout: float, env: dict | None = None) -> subprocess.CompletedProcess:
+    """The block in a session of its own, its output in files: a block that fails while a process it started in
+    the background still runs (a bus server) fails at once, and that process goes with it."""
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
            **(env or {})}
-    return subprocess.run(["bash", "-e", "-c", script], cwd=clone, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(["bash", "-e", "-c", script], cwd=clone, env=env, stdout=out, stderr=err,
+                                text=True, start_new_session=True)
+        try:
+            proc.wait(timeout=timeout)
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait()
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
 
 
 def check_block(clone: Path, first: str, script: str, timeout: float = 3600) -> None:
@@ -108,18 +143,14 @@ def blocks_in_order() -> list[tuple[str, str]]:
 
 
 def test_readme_sh_blocks_run_as_written(clone):
-    from tools.vm import vm_unavailable_reason
-
     skipped = []
     for first, block in blocks_in_order():
         script = block
         if first.startswith("pip install -e . && "):
             script = block[len("pip install -e . && "):]      # installed already: the rest as written
-        if first.startswith("abs-hil vm "):
-            why = vm_unavailable_reason()
-            if why:
-                skipped.append(f"{first}: {why}")
-                continue
+        if first in NEEDS and shutil.which(NEEDS[first][0]) is None:
+            skipped.append(f"{first}: {NEEDS[first][1]}")
+            continue
         check_block(clone, first, script)
     if skipped:
         pytest.skip("; ".join(skipped))

@@ -109,6 +109,9 @@ def test_cycle_times_and_buses_come_from_the_dbc():
     dbc = cantools.database.load_file(str(DB.path))
     for message in dbc.messages:
         codec = DB.by_id[message.frame_id]
+        if codec.service is not None:               # UDS/XCP event frames: never due on a cycle
+            assert message.cycle_time is None and not any(codec.due(k) for k in range(20))
+            continue
         assert codec.cycle_ms == message.cycle_time
         assert codec.due(0)
         assert [k for k in range(20) if codec.due(k)] == list(range(0, 20, message.cycle_time))

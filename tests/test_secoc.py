@@ -33,7 +33,9 @@ def test_dbc_declares_the_secured_pdus_and_the_key_file_is_marked_as_test_keys()
     pdus = secured_pdus(DB)
     assert set(pdus) == {"PRESSURE_CMD", "WHEEL_SPEED"}
     assert pdus["PRESSURE_CMD"].in_frame and not pdus["WHEEL_SPEED"].in_frame
-    assert "TEST KEYS" in DEFAULT_KEYS.read_text()
+    from tools.datafiles import data_file
+
+    assert "TEST KEYS" in data_file(DEFAULT_KEYS).read_text()
 
 
 def test_cmac_is_aes_cmac_rfc4493():

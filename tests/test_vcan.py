@@ -25,7 +25,8 @@ pytestmark = pytest.mark.vcan
 REPO = Path(__file__).resolve().parents[1]
 DBC = REPO / "dbc" / "abs_hil.dbc"
 SENDER_FRAMES_PER_BUS = 100
-RUN_ARGS = ["run", "-i", "socketcan", "-c", "vcan0", "--actuator-channel", "vcan1", "--duration", "0.2"]
+# from 1 m/s: at rest after 0.56 s simulated, so that the tester's BIT (50 ms) is done within the second
+RUN_ARGS = ["run", "-i", "socketcan", "-c", "vcan0", "--actuator-channel", "vcan1", "--speed", "1", "--duration", "1.0"]
 RUN_FLAGS = ("-i", "-c", "--actuator-channel", "--duration", "--out")
 
 # --------------------------------------------------------------------------- what runs on the bus side
@@ -65,16 +66,42 @@ echo $? > "$OUT/sender/rc"
 stop_capture
 echo "sender $(now)" >> "$OUT/timings"
 
-# 2) the closed loop over real SocketCAN (abs-hil run).
+# 2) the closed loop over real SocketCAN (abs-hil run), EMA_STATUS lost 0.1-0.2 s, with a tester on vcan0 meanwhile:
+#    udsoncan over can-isotp (tests/diag_client.py, the ABS's BIT only: the VM is slow)
 if [ "$WANT_CLOSED_LOOP" = closedloop ]; then
     start_capture "$OUT/closedloop"
-    abs-hil RUN_ARGS --out "$OUT/closedloop/run" > "$OUT/closedloop/run.out" 2>&1
+    printf '[[faults]]\ntype = "drop"\nmessage = "EMA_STATUS"\nstart = 0.1\nend = 0.2\n' > "$OUT/closedloop/loss.toml"
+    abs-hil RUN_ARGS --faults "$OUT/closedloop/loss.toml" --out "$OUT/closedloop/run" > "$OUT/closedloop/run.out" 2>&1 &
+    RUN=$!
+    "$PY" TESTER_CLIENT "$OUT/closedloop/tester.json" -i socketcan -c vcan0 --slow --loss-end 0.2 --bits abs \
+        > "$OUT/closedloop/tester.out" 2>&1
+    echo $? > "$OUT/closedloop/tester_rc"
+    wait $RUN
     echo $? > "$OUT/closedloop/rc"
     stop_capture
     echo "closedloop $(now)" >> "$OUT/timings"
 fi
+# 3) pyxcp against a live run on vcan0 (tests/xcp_master_scenario.py; checked by tests/xcp_checks.py). A master
+#    killed by a signal is tried again, up to three times in all (pyxcp 0.29.20 segfaulted in two CI runs under the
+#    VM's emulated CPU, exit 139, in the master's own process, never on this machine's VM runs): its output stays
+#    in xcp.crash.out with faulthandler's stacks, the test says so, and its orphaned run is ended first (the run's
+#    folder is in its command line; the next attempt removes that folder before it starts its own run).
+if [ "$WANT_CLOSED_LOOP" = closedloop ]; then
+    for attempt in 1 2 3; do
+        "$PY" -X faulthandler tests/xcp_master_scenario.py "$OUT/xcp" --interface socketcan --channel vcan0 \
+            --timeout 10 > "$OUT/xcp.out" 2>&1
+        rc=$?
+        echo "$rc" >> "$OUT/xcp.attempts"
+        [ "$rc" -lt 128 ] && break
+        cat "$OUT/xcp.out" >> "$OUT/xcp.crash.out"
+        pkill -f -- "$OUT/xcp/run" 2>/dev/null
+        sleep 2
+    done
+    echo $rc > "$OUT/xcp.rc"
+    echo "xcp $(now)" >> "$OUT/timings"
+fi
 echo done > "$OUT/done"
-""".replace("RUN_ARGS", " ".join(RUN_ARGS))
+""".replace("RUN_ARGS", " ".join(RUN_ARGS)).replace("TESTER_CLIENT", str(Path(__file__).resolve().parent / "diag_client.py"))
 
 SENDER_PY = textwrap.dedent(
     f"""
@@ -219,7 +246,6 @@ def vcan_session(tmp_path_factory) -> VcanSession:
     import time
 
     from tools import vm
-    from tools.errors import UserError
 
     if vm.native_vcan_available(("vcan0", "vcan1")):
         mode = "native"
@@ -243,12 +269,18 @@ def vcan_session(tmp_path_factory) -> VcanSession:
         session = VcanSession(mode, out, run_problem, None, time.time() - started, proc.returncode,
                               proc.stdout + proc.stderr)
     else:
-        timeout = float(os.environ.get("ABS_HIL_VM_TIMEOUT", "900"))
-        try:
-            res = vm.run_in_vm(command, rwdir=out, cwd=REPO, env=env, timeout=timeout)
-        except UserError as exc:
-            pytest.fail(f"the vcan VM failed: {exc}", pytrace=False)
-        session = VcanSession(mode, out, run_problem, res.boot_seconds, res.wall_seconds, res.returncode, res.output)
+        # through the user's command, `abs-hil vm` (the README's VM block, which the README test leaves to this one)
+        timeout = float(os.environ.get("ABS_HIL_VM_TIMEOUT", "2400"))
+        argv = [sys.executable, "-m", "tools", "vm", "--rwdir", str(out), "--timeout", f"{timeout:g}", "-q", "-v",
+                *[f"--env={k}={v}" for k, v in env.items()], "--", command]
+        started = time.time()
+        proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout + 120)
+        ended = re.search(r"abs-hil vm: kernel .*?, boot (\S+)", proc.stderr)   # -v: the VM came up and ended
+        if not ended:
+            pytest.fail(f"the vcan VM failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}", pytrace=False)
+        boot = float(ended.group(1)) if ended.group(1) != "unknown" else None
+        session = VcanSession(mode, out, run_problem, boot, time.time() - started, proc.returncode,
+                              proc.stdout + proc.stderr)
     if session.returncode != 0 or not (out / "done").exists():
         pytest.fail(f"vcan scenarios ({mode}) exited {session.returncode}: {session.output[-2000:]}", pytrace=False)
     boot = f", boot {session.boot_seconds:.1f} s" if session.boot_seconds is not None else ""
@@ -313,8 +345,8 @@ def test_python_can_frames_arrive_intact_and_decode(vcan_session, db):
 def test_closed_loop_capture_matches_bus_log(vcan_session, db):
     if vcan_session.run_problem:
         pytest.fail(
-            "the closed-loop vcan test needs `abs-hil run -i socketcan -c vcan0 --actuator-channel vcan1 "
-            f"--duration 0.2 --out DIR` (writing DIR/bus.log and DIR/summary.json), which is not available yet: "
+            f"the closed-loop vcan test needs `abs-hil {' '.join(RUN_ARGS)} --out DIR` (writing DIR/bus.log and "
+            f"DIR/summary.json), which is not available yet: "
             f"{vcan_session.run_problem}",
             pytrace=False,
         )
@@ -345,3 +377,67 @@ def test_closed_loop_capture_matches_bus_log(vcan_session, db):
         for fid in sorted(got_ids):
             a, b = got_ids[fid], want_ids[fid]
             assert a == b, f"{ch} 0x{fid:03X}: {first_difference([(fid, d) for d in a], [(fid, d) for d in b])}"
+
+
+def test_udsoncan_client_against_a_run_over_vcan(vcan_session):
+    """Issue 18's Must-show over real SocketCAN: the exchange of tests/diag_client.py (as on the default bus,
+    tests/test_diag_live.py; the ABS's BIT only) against the closed loop's `abs-hil run -i socketcan -c vcan0`,
+    EMA_STATUS lost 0.1-0.2 s."""
+    from diag_client import check
+
+    if vcan_session.run_problem:
+        pytest.fail(f"the tester needs `abs-hil run` over SocketCAN: {vcan_session.run_problem}", pytrace=False)
+    cl = vcan_session.out / "closedloop"
+    assert (cl / "tester.json").exists(), (cl / "tester.out").read_text()[-3000:]
+    check(json.loads((cl / "tester.json").read_text()))
+    assert (cl / "tester_rc").read_text().strip() == "0", (cl / "tester.out").read_text()[-3000:]
+
+
+def _xcp_session(vcan_session):
+    if vcan_session.run_problem:
+        pytest.fail(f"the XCP test needs abs-hil run: {vcan_session.run_problem}", pytrace=False)
+    rc = (vcan_session.out / "xcp.rc").read_text().strip()
+    assert rc == "0", f"the XCP master scenario exited {rc}: {(vcan_session.out / 'xcp.out').read_text()[-3000:]}"
+    crash = vcan_session.out / "xcp.crash.out"
+    if crash.exists():
+        import warnings
+
+        codes = (vcan_session.out / "xcp.attempts").read_text().split()
+        warnings.warn(f"the XCP master was killed by a signal (exit codes {codes}) and passed when tried again; "
+                      f"the thread that crashed: {_crashed_thread(crash.read_text())}")
+    return vcan_session.out / "xcp"
+
+
+def _crashed_thread(text: str) -> str:
+    """faulthandler's stack of the thread that took the signal ("Current thread ..."), with the extension modules
+    it lists: the part of a crash report that says where it happened."""
+    at = text.find("Current thread")
+    if at < 0:
+        return text[-1500:]
+    end = text.find("\n\n", at)
+    modules = text.find("Extension modules:", at)
+    return text[at:end if end > 0 else at + 2000] + ("\n" + text[modules:modules + 800] if modules > 0 else "")
+
+
+def test_pyxcp_on_vcan0_uploads_records_and_is_refused_as_on_the_default_bus(vcan_session):
+    import xcp_checks as checks
+    from xcp_master_scenario import DAQ_S, K1_NEW
+
+    out = _xcp_session(vcan_session)
+    res = checks.load(out)
+    frames = checks.log_frames(out / "run" / "bus.log")
+    checks.check_short_uploads(res, frames)
+    checks.check_daq(res, frames, DAQ_S)
+    checks.check_refusals(res, K1_NEW)
+
+
+def test_pyxcp_on_vcan0_calibrates_mid_braking(vcan_session, tmp_path):
+    import xcp_checks as checks
+    from xcp_master_scenario import DURATION_S, K1_NEW
+
+    out = _xcp_session(vcan_session)
+    reference = tmp_path / "reference"
+    proc = subprocess.run([sys.executable, "-m", "tools", "run", "--mil", "--duration", str(DURATION_S), "--out",
+                           str(reference), "-q"], capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    checks.check_calibration(checks.load(out), out / "run", reference, K1_NEW)

@@ -17,10 +17,11 @@ from typing import Mapping
 
 from firmware.abs import ANTISKID
 from tools import metrics
-from tools.closedloop import CAL_DIR, simulate
+from tools.closedloop import simulate
+from tools.datafiles import data_file
 from tools.tomlio import load_toml
 
-CALIBRATIONS = {"default": CAL_DIR / "abs.toml", "paper": CAL_DIR / "abs-paper.toml"}
+CALIBRATIONS = {"default": "calibration/abs.toml", "paper": "calibration/abs-paper.toml"}
 SPEEDS = (30.0, 50.0, 72.0)
 RUNWAYS = ("dry", "icy")
 V_CUTOUT = 4.0
@@ -28,7 +29,7 @@ V_BRAKING = 10.0
 
 
 def calibration(name: str) -> dict:
-    return load_toml(CALIBRATIONS[name])
+    return load_toml(data_file(CALIBRATIONS[name]))
 
 
 def slip_metrics(runway: str, v0: float, variant: str, cal: Mapping, extra: Mapping | None = None) -> dict:

@@ -6,10 +6,17 @@ relays every frame record to every other client of the record's channel, so all 
 frame order per channel, as on a real bus. Each run starts its own server on a socket in its own private
 directory, so parallel runs never see each other.
 
-Protocol: the client sends ``ABSHIL2 <channel>[,<channel>...] <receive_own 0|1>\\n``; the server answers
-``OK <id> [<id>...]\\n``, one small integer per channel, the same for every client of that channel. Then
-both sides exchange fixed-size records (`RECORD`) whose ``channel`` field is that id. The server reads only
-that field; it never looks inside frames.
+Protocol: the client sends ``ABSHIL2 <channel>[,<channel>...] <receive_own 0|1>[ node=<role>[ roster]]\\n``; the
+server answers ``OK <id> [<id>...]\\n``, one small integer per channel, the same for every client of that
+channel. Then both sides exchange fixed-size records (`RECORD`) whose ``channel`` field is that id. The server
+reads only that field; it never looks inside frames. A bench node names its role (``node=abs``); the relay
+takes its pid from the socket (SO_PEERCRED), so a hosting plant knows which of the nodes it waits for have
+joined. Any other client (a python-can tool: can.logger, a tester, a calibration master) is a listener: it
+gets every frame and may send, but no run waits for it. When the bus ends in order (the run is over, the
+server is stopped) every client gets one last record on channel `END_CHANNEL` before the socket closes, so a
+tool can tell the end of a run from a crash. A node that asks for the ``roster`` (a plant started by hand
+against a bus server, which must know when its controllers are there) gets one record on `ROSTER_CHANNEL`
+per bench node that joins or leaves (and one per node already there): no other client ever sees one.
 
 A lockstep run started by `abs-hil run` hosts the relay in the plant's own process (`BusRelay` with the
 plant's channels; tools.canbus.HostLink): the same socket, protocol and total order for every client (the
@@ -25,6 +32,7 @@ import signal
 import socket
 import struct
 import sys
+import time
 
 # timestamp (f64), arbitration id with flags (u32), dlc (u8), flags (u8), channel id (u16), data (8 bytes)
 RECORD = struct.Struct("<dIBBH8s")
@@ -32,10 +40,16 @@ CHANNEL_OFFSET = 14                  # byte offset of the channel id in a record
 HELLO_MAGIC = b"ABSHIL2"
 MAX_HELLO = 512
 MAX_CHANNELS = 255
+END_CHANNEL = 0xFFFF                 # channel id of the one record that says the bus ended in order
+END_RECORD = RECORD.pack(0.0, 0, 0, 0, END_CHANNEL, bytes(8))
+ROSTER_CHANNEL = 0xFFFE              # a bench node joined (dlc 1) or left (dlc 0): pid in the id field, role in data
+MAX_BACKLOG = 16 << 20               # bytes a client may fall behind; beyond, its frames are dropped (an overrun)
+_PEERCRED = struct.Struct("3i")      # struct ucred: pid, uid, gid
 
 
 class _Client:
-    __slots__ = ("sock", "channels", "receive_own", "inbuf", "outbuf", "hello_done")
+    __slots__ = ("sock", "channels", "receive_own", "inbuf", "outbuf", "hello_done", "role", "pid", "overruns",
+                 "roster")
 
     def __init__(self, sock: socket.socket | None) -> None:
         self.sock = sock
@@ -44,6 +58,10 @@ class _Client:
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.hello_done = False
+        self.role: str | None = None          # a bench node's role (its hello's node=); None: a listener
+        self.pid: int | None = None           # the peer's pid, from the socket (SO_PEERCRED)
+        self.overruns = 0                     # records dropped because the client fell MAX_BACKLOG behind
+        self.roster = False                   # it asked for the bench nodes' joins and leaves (ROSTER_CHANNEL)
 
 
 class BusRelay:
@@ -77,6 +95,14 @@ class BusRelay:
         """Clients past their hello."""
         return sum(1 for c in self.clients.values() if c.hello_done)
 
+    def nodes(self) -> list[tuple[str, int | None]]:
+        """(role, pid) of the clients that joined as bench nodes (the others are listeners)."""
+        return [(c.role, c.pid) for c in self.clients.values() if c.hello_done and c.role is not None]
+
+    @property
+    def listeners(self) -> int:
+        return sum(1 for c in self.clients.values() if c.hello_done and c.role is None)
+
     def step(self, timeout_ms: int, flush: bool = True, watch_fd: int | None = None) -> bytes | None:
         """One poll of up to `timeout_ms`: accept, read, relay. Returns the records addressed to the host (b"" if
         none), or None if `watch_fd` became readable or hung up. With flush=False the clients' records wait in
@@ -97,7 +123,8 @@ class BusRelay:
                     continue
                 conn.setblocking(False)
                 conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-                clients[conn.fileno()] = _Client(conn)
+                clients[conn.fileno()] = client = _Client(conn)
+                client.pid = _peer_pid(conn)
                 self.poller.register(conn, select.POLLIN)
                 self._update_targets()
                 continue
@@ -121,10 +148,12 @@ class BusRelay:
                 chunk = data                   # the usual case: whole records, no copy
             else:
                 client.inbuf += data
-                if not client.hello_done and not _read_hello(client, self.channel_ids):
-                    if client.sock.fileno() < 0:      # a bad hello: the client was dropped
-                        self._drop(fd, client)
-                    continue
+                if not client.hello_done:
+                    if not _read_hello(client, self.channel_ids):
+                        if client.sock.fileno() < 0:      # a bad hello: the client was dropped
+                            self._drop(fd, client)
+                        continue
+                    self._joined(client)
                 usable = len(client.inbuf) - len(client.inbuf) % size
                 if not usable:
                     continue
@@ -165,7 +194,27 @@ class BusRelay:
             return
         _flush(client, self.poller)
 
+    def _joined(self, client: _Client) -> None:
+        """Roster records for a client past its hello: it, if a node, to the roster clients; the nodes already
+        there to it, if it asked."""
+        if client.roster:
+            for other in self.clients.values():
+                if other is not client and other.hello_done and other.role is not None:
+                    client.outbuf += _roster_record(other, True)
+                    self._pending.add(client)
+        if client.role is not None:
+            self._tell_roster(client, True)
+
+    def _tell_roster(self, node: _Client, joined: bool) -> None:
+        record = _roster_record(node, joined)
+        for other in self.clients.values():
+            if other.roster and other.hello_done and other is not node:
+                other.outbuf += record
+                self._pending.add(other)
+
     def _drop(self, fd: int, client: _Client) -> None:
+        if client.hello_done and client.role is not None:
+            self._tell_roster(client, False)
         try:
             self.poller.unregister(fd)
         except (KeyError, ValueError):
@@ -176,8 +225,14 @@ class BusRelay:
         del self.clients[fd]
         self._update_targets()
 
-    def close(self) -> None:
+    def close(self, end: bool = True, wait_s: float = 0.5) -> None:
+        """Close the bus. With `end` (an orderly end: the run is over, the server was told to stop) each client
+        first gets what is still queued for it and the END record, within `wait_s` in all; a client that does
+        not read that long just sees the socket close."""
+        deadline = time.monotonic() + wait_s
         for client in self.clients.values():
+            if end and client.hello_done:
+                _send_last(client, deadline)
             client.sock.close()
         self.clients.clear()
         self._update_targets()
@@ -227,6 +282,9 @@ def _relay(sender: _Client, chunk: bytes, clients, touched: set) -> None:
         mine = used & other.channels
         if not mine:
             continue
+        if len(other.outbuf) > MAX_BACKLOG:     # a client that stopped reading: its frames are lost, the bus goes on
+            other.overruns += len(chunk) // size
+            continue
         if len(mine) == len(used):
             other.outbuf += chunk
         else:
@@ -242,6 +300,16 @@ def _relay(sender: _Client, chunk: bytes, clients, touched: set) -> None:
         touched.add(other)
 
 
+def _roster_record(node: _Client, joined: bool) -> bytes:
+    return RECORD.pack(0.0, node.pid or 0, 1 if joined else 0, 0, ROSTER_CHANNEL,
+                       node.role.encode("ascii", "replace")[:8].ljust(8, b"\0"))
+
+
+def roster_role(data: bytes) -> str:
+    """The role a roster record names (its first 8 characters)."""
+    return bytes(data).rstrip(b"\0").decode("ascii", "replace")
+
+
 def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
     end = client.inbuf.find(b"\n")
     if end < 0:
@@ -250,6 +318,12 @@ def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
         return False
     parts = bytes(client.inbuf[:end]).split()
     del client.inbuf[: end + 1]
+    role = None
+    roster = len(parts) == 5 and parts[4] == b"roster"
+    if roster:
+        parts.pop()
+    if len(parts) == 4 and parts[3].startswith(b"node=") and len(parts[3]) > 5:
+        role = parts.pop()[5:].decode("ascii", "replace")
     names = parts[1].split(b",") if len(parts) == 3 else []
     if len(parts) != 3 or parts[0] != HELLO_MAGIC or not all(names) or parts[2] not in (b"0", b"1"):
         client.sock.close()
@@ -260,6 +334,8 @@ def _read_hello(client: _Client, channel_ids: dict[bytes, int]) -> bool:
     ids = [_channel_id(channel_ids, name) for name in names]
     client.channels = frozenset(ids)
     client.receive_own = parts[2] == b"1"
+    client.role = role
+    client.roster = roster and role is not None
     client.hello_done = True
     try:
         client.sock.sendall(b"OK " + b" ".join(b"%d" % i for i in ids) + b"\n")
@@ -273,6 +349,31 @@ def _channel_id(channel_ids: dict[bytes, int], name: bytes) -> int:
     if name not in channel_ids:
         channel_ids[name] = len(channel_ids)
     return channel_ids[name]
+
+
+def _peer_pid(conn: socket.socket) -> int | None:
+    """The connecting process's pid, as the kernel knows it (Linux SO_PEERCRED), or None elsewhere."""
+    try:
+        return _PEERCRED.unpack(conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size))[0]
+    except (AttributeError, OSError):
+        return None
+
+
+def _send_last(client: _Client, deadline: float) -> None:
+    """What is still queued for a client, then END_RECORD, blocking until `deadline` at the latest."""
+    data = bytes(client.outbuf) + END_RECORD
+    client.outbuf.clear()
+    sock = client.sock
+    try:
+        while data:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            sock.settimeout(left)
+            sent = sock.send(data)
+            data = data[sent:]
+    except OSError:                    # gone already, or not reading: it sees the socket close
+        return
 
 
 def _flush(client: _Client, poller: select.poll) -> None:

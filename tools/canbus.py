@@ -16,11 +16,14 @@ from __future__ import annotations
 
 import abc
 import errno
+import logging
 import math
 import os
+import re
 import select
 import socket as _socket
 import struct
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +31,7 @@ from typing import Iterator
 
 import can
 
-from tools.busserver import HELLO_MAGIC, RECORD, BusRelay
+from tools.busserver import CHANNEL_OFFSET, END_CHANNEL, HELLO_MAGIC, RECORD, ROSTER_CHANNEL, BusRelay, roster_role
 from tools.errors import UserError
 from tools.frames import BUSES, Frame
 
@@ -40,16 +43,43 @@ _ID_MASK = 0x1FFFFFFF
 _new_frame = tuple.__new__
 
 
+class BusEnded(SystemExit):
+    """The run on this default bus is over (the relay closed it in order). Raised by `LocalBus.recv`/`send`
+    in the main thread with on_end="exit" (the default): a python-can tool (can.logger, can.viewer, can.player)
+    then leaves its loop, its `finally` closing bus and log, and exits 0 without a traceback. A script that wants
+    to go on catches it. In another thread (a Notifier's reader) a plain SystemExit(0) ends the thread silently
+    (threading's excepthook passes over exactly SystemExit, not its subclasses)."""
+
+    def __init__(self, info: str) -> None:
+        super().__init__(0)
+        self.info = info
+
+    def __str__(self) -> str:
+        return self.info
+
+
+class BusEndedError(can.CanOperationError):
+    """The same end of the run with on_end="error": a CAN error like any other (the bench's own nodes)."""
+
+
 class LocalBus(can.BusABC):
     """python-can backend of the default bus: frames relayed by `tools.busserver` (Unix socket).
 
     Options: ``channel`` (bus name, e.g. ``brake``; several as a list or ``brake,actuator``: one connection,
     each received message's ``channel`` names its bus, `send` uses ``msg.channel``), ``socket`` (server path;
-    default from the ``ABS_HIL_BUS_SOCKET`` environment variable), ``receive_own_messages``.
+    default from the ``ABS_HIL_BUS_SOCKET`` environment variable), ``receive_own_messages``, ``on_end``
+    (what `recv`/`send` do once the run has ended: "exit", the default, raises `BusEnded`; "error" raises
+    `BusEndedError`), ``node`` (the bench's own nodes name their role; a client without one is a listener,
+    which no run waits for), ``roster`` (with ``node``: keep the list of the bench nodes on the bus, `nodes`).
     """
 
     def __init__(self, channel="brake", socket: str | None = None,
-                 receive_own_messages: bool = False, **kwargs) -> None:
+                 receive_own_messages: bool = False, on_end: str = "exit", node: str | None = None,
+                 roster: bool = False, **kwargs) -> None:
+        if on_end not in ("exit", "error"):
+            raise can.CanInitializationError(f"abs_hil_local: on_end={on_end!r}: give exit or error")
+        if node is not None and not re.fullmatch(r"[a-z][a-z0-9_-]{0,31}", str(node)):
+            raise can.CanInitializationError(f"abs_hil_local: bad node name {node!r}")
         path = socket or os.environ.get("ABS_HIL_BUS_SOCKET")
         if not path:
             raise can.CanInitializationError(
@@ -62,7 +92,9 @@ class LocalBus(can.BusABC):
         try:
             _connect(sock, path, float(kwargs.pop("connect_timeout", CONNECT_WAIT_S)))
             sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 1 << 20)
-            sock.sendall(b"%s %s %d\n" % (HELLO_MAGIC, ",".join(names).encode(), 1 if receive_own_messages else 0))
+            sock.sendall(b"%s %s %d%s%s\n" % (HELLO_MAGIC, ",".join(names).encode(), 1 if receive_own_messages else 0,
+                                              b" node=%s" % str(node).encode() if node else b"",
+                                              b" roster" if node and roster else b""))
             reply = _read_line(sock, 10.0)
         except OSError as exc:
             sock.close()
@@ -78,6 +110,10 @@ class LocalBus(can.BusABC):
         self._buf = bytearray()
         self._pos = 0
         self._rcvtimeo: float | None = None
+        self._on_end = on_end
+        self._path = path
+        self.ended = False                 # the relay said the run is over (its END record came)
+        self.nodes: set[tuple[str, int]] | None = set() if node and roster else None   # (role, pid) on the bus
         self.channel_ids = dict(zip(names, ids))
         self.channel_names = dict(zip(ids, names))
         self._default_id = ids[0]
@@ -86,6 +122,8 @@ class LocalBus(can.BusABC):
 
     # ---- python-can API -------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.ended:
+            raise self._end()
         chan = self.channel_ids.get(str(msg.channel), self._default_id) if msg.channel is not None else self._default_id
         arb = msg.arbitration_id
         if msg.is_extended_id:
@@ -98,10 +136,21 @@ class LocalBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None):
         size = RECORD.size
-        if len(self._buf) - self._pos < size and not self._fill(timeout):
-            return None, False
+        if len(self._buf) - self._pos < size:
+            # a reader thread's bus may be shut down from another thread (pyxcp closes it while its listener reads)
+            try:
+                if not self._fill(timeout):
+                    return None, False
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"abs_hil_local: the bus is shut down ({exc})") from exc
         stamp, arb, dlc, _flags, chan, data = RECORD.unpack_from(self._buf, self._pos)
         self._pos += size
+        if chan == END_CHANNEL:
+            self.ended = True
+            raise self._end()
+        if chan == ROSTER_CHANNEL:
+            self._roster(arb, dlc, data)
+            return None, False
         msg = can.Message(
             timestamp=stamp, arbitration_id=arb & _ID_MASK, is_extended_id=bool(arb & _EXT_FLAG),
             is_remote_frame=bool(arb & _RTR_FLAG), is_error_frame=bool(arb & _ERR_FLAG), dlc=dlc,
@@ -115,22 +164,53 @@ class LocalBus(can.BusABC):
         super().shutdown()
         self._sock.close()
 
+    def _end(self) -> SystemExit | can.CanOperationError:
+        info = f"abs_hil_local: the run on {self._path} is over; the bus is closed"
+        if self._on_end == "error":
+            return BusEndedError(info)
+        logging.getLogger("can.abs_hil_local").warning("%s", info)
+        return BusEnded(info) if threading.current_thread() is threading.main_thread() else SystemExit(0)
+
     # ---- the hot path: records in and out in batches -----------------------------------------
     def send_records(self, payload: bytes) -> None:
+        if self.ended:
+            raise self._end()
         try:
             self._sock.sendall(payload)
         except OSError as exc:
             raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
 
     def recv_records(self, timeout: float | None) -> memoryview | bytes:
-        """Every whole record available now, waiting up to `timeout` for the first (b"" if none came)."""
+        """Every whole record available now, waiting up to `timeout` for the first (b"" if none came). The END
+        record, if it came, is the last one the relay ever sends: it is taken off and the next call raises."""
+        if self.ended:
+            raise self._end()
         size = RECORD.size
         if len(self._buf) - self._pos < size and not self._fill(timeout):
             return b""
         end = len(self._buf) - (len(self._buf) - self._pos) % size
+        if self._buf[end - size + CHANNEL_OFFSET:end - size + CHANNEL_OFFSET + 2] == _END_BYTES:
+            self.ended = True
+            end -= size
         out = bytes(self._buf[self._pos:end])
         self._pos = end
+        if self.nodes is not None and b"\xff" in out[CHANNEL_OFFSET + 1::size]:
+            keep = []
+            for i in range(0, len(out), size):
+                _stamp, arb, dlc, _flags, chan, data = RECORD.unpack_from(out, i)
+                if chan == ROSTER_CHANNEL:
+                    self._roster(arb, dlc, data)
+                else:
+                    keep.append(out[i:i + size])
+            out = b"".join(keep)
         return out
+
+    def _roster(self, pid: int, joined: int, data: bytes) -> None:
+        entry = (roster_role(data), pid)
+        if joined:
+            self.nodes.add(entry)
+        else:
+            self.nodes.discard(entry)
 
     def _fill(self, timeout: float | None) -> bool:
         """Read until at least one whole record is buffered (True) or the timeout passes (False)."""
@@ -180,10 +260,14 @@ class LocalBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"abs-hil bus server connection lost: {exc}") from exc
         if not chunk:
+            if self.ended or self._buf[-RECORD.size + CHANNEL_OFFSET:][:2] == _END_BYTES:
+                self.ended = True
+                raise self._end()
             raise can.CanOperationError("abs-hil bus server closed the connection")
         return chunk
 
 
+_END_BYTES = struct.pack("<H", END_CHANNEL)
 BLOCKING_RECV_MIN_S = 0.02    # waits this long or longer block in recv itself (SO_RCVTIMEO); shorter ones select
 _TIMEVAL = struct.Struct("@ll")
 CONNECT_WAIT_S = 10.0     # a node started together with its bus server (README) waits this long for the socket
@@ -332,6 +416,7 @@ class LocalLink(Link):
         self._chan = {b: bus.channel_ids[b] for b in buses}
         self._bus_of = {i: b for b, i in self._chan.items()}
         self._others = _NO_FILTER
+        self._held = bytearray()              # records taken while waiting for the nodes, before time started
         self.frames_tx = 0
         self.frames_rx = 0
 
@@ -346,9 +431,11 @@ class LocalLink(Link):
 
     def recv(self, timeout: float) -> list[Frame]:
         try:
-            payload = self._bus.recv_records(timeout)
+            payload = self._bus.recv_records(0.0 if self._held else timeout)
         except can.CanError as exc:
             raise BusFailure(f"default bus: receive failed: {exc}") from exc
+        if self._held:
+            payload, self._held = bytes(self._held) + payload, bytearray()
         if not payload:
             return []
         frames = _frames(payload, self._bus_of, self._others)
@@ -359,6 +446,26 @@ class LocalLink(Link):
 
     def set_acceptance_filter(self, others: frozenset[int]) -> None:
         self._others = frozenset(others)
+
+    def wait_for_nodes(self, expected: dict[str, int | None], timeout_s: float, should_exit=lambda: False) -> list:
+        """Until every node of `expected` has joined the bus server (the roster, which the link asked for), at
+        most `timeout_s`; the roles still missing then. Nothing is sent meanwhile: a hand-started plant's time
+        starts once its controllers are there, else it goes on without them as before."""
+        nodes = self._bus.nodes
+        if nodes is None:
+            return []
+        deadline = time.monotonic() + timeout_s
+        while (missing := _missing_nodes(expected, nodes)) and not should_exit():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                payload = self._bus.recv_records(min(left, 0.05))
+            except can.CanError as exc:
+                raise BusFailure(f"default bus: receive failed: {exc}") from exc
+            if payload:               # a listener's or an intruder's frames before time starts: for the first recv
+                self._held += payload
+        return missing
 
     def fileno(self) -> int:
         return self._bus.fileno()
@@ -397,14 +504,33 @@ class HostLink(Link):
         self.frames_tx = 0
         self.frames_rx = 0
 
-    def wait_for_clients(self, count: int, timeout_s: float, should_exit=lambda: False) -> None:
-        """Until `count` clients have joined (the run's other nodes), relaying meanwhile."""
+    def wait_for_nodes(self, expected: dict[str, int | None], timeout_s: float, should_exit=lambda: False) -> None:
+        """Until every node of `expected` (role -> the pid the launcher started it with, or None: any) has joined
+        and named itself, relaying meanwhile. Listeners (clients that name no role, or another pid) don't count."""
         deadline = time.monotonic() + timeout_s
-        while self._relay.members < count and not should_exit():
+        while (missing := self.missing_nodes(expected)) and not should_exit():
             if time.monotonic() > deadline:
-                raise BusFailure(f"only {self._relay.members} of the run's {count} other nodes joined the bus "
-                                 f"within {timeout_s:.0f} s")
+                joined = len(expected) - len(missing)
+                raise BusFailure(f"only {joined} of the run's {len(expected)} other nodes joined the bus within "
+                                 f"{timeout_s:.0f} s (missing: {', '.join(missing)})")
             self._relay.step(50)
+
+    def node_pids(self, role: str) -> set[int | None]:
+        """The pids of the clients that joined as node `role`."""
+        return {pid for r, pid in self._relay.nodes() if r == role}
+
+    def await_rejoin(self, role: str, old_pids: set, timeout_s: float, should_exit=lambda: False) -> None:
+        """Until node `role` has joined again from another process than `old_pids` (a restarted node), relaying
+        meanwhile: a lockstep plant holds time for it, so the restart costs simulated time independent of how long
+        the operating system takes to start the process."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.node_pids(role) - old_pids) and not should_exit():
+            if time.monotonic() > deadline:
+                raise BusFailure(f"the restarted node {role} did not join the bus again within {timeout_s:.0f} s")
+            self._relay.step(50)
+
+    def missing_nodes(self, expected: dict[str, int | None]) -> list[str]:
+        return _missing_nodes(expected, self._relay.nodes())
 
     def send(self, out, timestamp: float = 0.0) -> None:
         if not out:
@@ -436,6 +562,9 @@ class HostLink(Link):
                 break
             now = time.monotonic()
             if now >= deadline:
+                if relay.pending and self._pending_since is not None and now >= self._pending_since + self.LAZY_FLUSH_S:
+                    relay.flush_all()             # due while we waited (a loaded machine): not held to the next call
+                    self._pending_since = None
                 return []
         frames = _frames(payload, self._bus_of, _NO_FILTER)
         self.frames_rx += len(frames)
@@ -466,13 +595,14 @@ class HostLink(Link):
                 return b""
 
     def close(self, linger_s: float = 0.0) -> None:
-        """With `linger_s`: first let the clients answer the stop tick and hang up (up to that long)."""
+        """With `linger_s`: first let the nodes answer the stop tick and hang up (up to that long). Then the bus
+        ends in order: every client still there (a listener) gets the END record (tools.busserver)."""
         relay = self._relay
         relay.flush_all()
         deadline = time.monotonic() + linger_s
-        while relay.clients and time.monotonic() < deadline:
+        while relay.nodes() and time.monotonic() < deadline:
             relay.step(20)
-        relay.close()
+        relay.close(end=True)
         if self._remove_dir:
             try:
                 os.rmdir(os.path.dirname(os.path.abspath(relay.path)))
@@ -481,6 +611,14 @@ class HostLink(Link):
 
 
 _NO_FILTER: frozenset[int] = frozenset()
+
+
+def _missing_nodes(expected: dict[str, int | None], joined) -> list[str]:
+    """The roles of `expected` (role -> pid, None: any) that no (role, pid) of `joined` stands for (roles compared
+    on the 8 characters a roster record carries, pid 0 or None: unknown)."""
+    return [role for role, pid in expected.items()
+            if not any(r in (role, role[:8]) and (not pid or not p or p == pid)
+                       for r, p in joined)]
 
 
 def _records(out, chan: dict[str, int], timestamp: float) -> bytes:
@@ -552,16 +690,19 @@ class PortsLink(Link):
             port.close()
 
 
-def open_link(specs: dict[str, BusSpec], receive_own: bool = False) -> Link:
+def open_link(specs: dict[str, BusSpec], receive_own: bool = False, node: str | None = None,
+              roster: bool = False) -> Link:
     """The buses of one node (bus name -> spec) as one Link; one default-bus connection where they share a
-    server, else python-can buses."""
+    server (on which the node names its role `node`, so that a hosting plant knows it from a listener), else
+    python-can buses."""
     first = next(iter(specs.values()))
     sockets = {s.kwargs.get("socket") or os.environ.get("ABS_HIL_BUS_SOCKET") for s in specs.values()}
     local = all(s.interface == LOCAL_INTERFACE for s in specs.values()) and len(sockets) == 1
     if local and all(s.channel == name for name, s in specs.items()):
         kwargs = {k: v for k, v in first.kwargs.items() if k != "receive_own_messages"}
         try:
-            bus = can.Bus(interface=LOCAL_INTERFACE, channel=list(specs), receive_own_messages=receive_own, **kwargs)
+            bus = can.Bus(interface=LOCAL_INTERFACE, channel=list(specs), receive_own_messages=receive_own,
+                          on_end="error", node=node, roster=roster, **kwargs)
         except (OSError, can.CanError, ValueError, TypeError) as exc:
             raise UserError(_explain_open_failure(first, exc)) from exc
         return LocalLink(bus, list(specs))
@@ -575,6 +716,8 @@ def open_port(spec: BusSpec, name: str, receive_own: bool = False) -> BusPort:
         kwargs["bitrate"] = spec.bitrate
     if spec.interface is not None:
         kwargs["interface"] = spec.interface
+    if spec.interface == LOCAL_INTERFACE:
+        kwargs.setdefault("on_end", "error")      # the end of the run is a BusFailure here, as any lost bus
     try:
         bus = can.Bus(channel=spec.channel, receive_own_messages=receive_own, **kwargs)
     except can.exceptions.CanInterfaceNotImplementedError as exc:
@@ -587,6 +730,15 @@ def open_port(spec: BusSpec, name: str, receive_own: bool = False) -> BusPort:
     except (OSError, can.CanError, ValueError, TypeError) as exc:
         raise UserError(_explain_open_failure(spec, exc)) from exc
     return BusPort(name, bus, str(spec.channel))
+
+
+def python_can_client(spec: BusSpec):
+    """A python-can bus and a `can.Notifier` reading it, for a client library built on python-can (udsoncan over
+    can-isotp's NotifierBasedCanStack: `abs-hil diag`). On the default bus the end of a run ends the Notifier's
+    thread silently."""
+    kwargs = {"on_end": "exit"} if spec.interface == LOCAL_INTERFACE else {}
+    port = open_port(BusSpec(spec.interface, spec.channel, spec.bitrate, {**spec.kwargs, **kwargs}), str(spec.channel))
+    return port._bus, can.Notifier(port._bus, [], timeout=0.1)
 
 
 def _explain_open_failure(spec: BusSpec, exc: BaseException) -> str:

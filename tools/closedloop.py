@@ -23,8 +23,6 @@ from typing import Any, Callable, Mapping
 from tools.frames import BusDatabase
 from tools.tomlio import load_toml
 
-ROOT = Path(__file__).resolve().parents[1]
-CAL_DIR = ROOT / "calibration"
 EMA_BENCH_SETTLE_S = 1.0
 
 
@@ -52,7 +50,9 @@ def _merge(base: dict, over: Mapping) -> dict:
 
 def load_calibration(node: str, path: str | Path | None = None, overrides: Mapping | None = None) -> dict:
     """calibration/<node>.toml (or `path`) as a dict, with nested `overrides` merged in."""
-    p = Path(path) if path is not None else CAL_DIR / f"{node}.toml"
+    from tools.datafiles import data_file
+
+    p = Path(path) if path is not None else data_file(f"calibration/{node}.toml")
     return _merge(load_toml(p, f"calibration file {p}"), overrides or {})
 
 

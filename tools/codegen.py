@@ -7,13 +7,15 @@ checks that the committed file is what this generator makes from the committed D
 from __future__ import annotations
 
 import math
+from importlib.resources import files
 from pathlib import Path
 
 import cantools
 
-ROOT = Path(__file__).resolve().parents[1]
-DBC_PATH = ROOT / "dbc" / "abs_hil.dbc"
-FORMATS_PATH = ROOT / "firmware" / "signal_formats.py"
+from firmware.ecu.symbols import snake
+from tools.frames import default_dbc
+
+FORMATS_PATH = Path(str(files("firmware"))) / "signal_formats.py"
 
 
 def frac_bits_of(scale: float, name: str) -> int:
@@ -23,8 +25,8 @@ def frac_bits_of(scale: float, name: str) -> int:
     return int(round(bits))
 
 
-def render(dbc_path: Path = DBC_PATH) -> str:
-    db = cantools.database.load_file(str(dbc_path))
+def render(dbc_path: Path | None = None) -> str:
+    db = cantools.database.load_file(str(dbc_path or default_dbc()))
     lines = [
         '"""Raw signal formats of the bus, generated from dbc/abs_hil.dbc by `abs-hil codegen`.',
         "",
@@ -40,19 +42,10 @@ def render(dbc_path: Path = DBC_PATH) -> str:
                 lo, hi = -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
             else:
                 lo, hi = 0, (1 << sig.length) - 1
-            const = f"{msg.name}_{_snake(sig.name)}".upper()
+            const = f"{msg.name}_{snake(sig.name)}".upper()
             lines.append(f"{const} = ({sig.length}, {sig.is_signed}, {fb}, {lo}, {hi})")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
-
-
-def _snake(name: str) -> str:
-    out = []
-    for i, ch in enumerate(name):
-        if ch.isupper() and i and (not name[i - 1].isupper() or (i + 1 < len(name) and name[i + 1].islower())):
-            out.append("_")
-        out.append(ch)
-    return "".join(out)
 
 
 def write(path: Path = FORMATS_PATH) -> Path:

@@ -14,13 +14,11 @@ import csv
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 from tools.faults import INTRUDER_TYPES, NODE_TYPES, tick_of
-from tools.launcher import READY_TIMEOUT_S, NodeProcess, _describe_death, await_controllers, launch, node_env
+from tools.launcher import READY_TIMEOUT_S, NodeProcess, _describe_death, await_controllers, launch
 from tools.nodes.process import RESTART_EXIT
 from tools.scenario import RunConfig
 
@@ -40,13 +38,10 @@ DETECTORS = {
 class FaultNodeProcess(NodeProcess):
     """A node process whose stderr log is appended to (a restarted node keeps its first life's lines)."""
 
-    def __init__(self, role: str, cfg_path: Path, out: Path, restart: bool = False) -> None:
-        self.role = role
-        self.stderr_path = out / f"node-{role}.stderr.log"
-        self._stderr = open(self.stderr_path, "a")
-        env = node_env({"ABS_HIL_RESTART": "1"} if restart else None)
-        self.proc = subprocess.Popen([sys.executable, "-m", "tools.nodes", role, str(cfg_path)],
-                                     stdout=subprocess.PIPE, stderr=self._stderr, start_new_session=True, env=env)
+    def __init__(self, role: str, cfg_path: Path, out: Path, restart: bool = False,
+                 extra_env: dict | None = None) -> None:
+        super().__init__(role, cfg_path, out, {**({"ABS_HIL_RESTART": "1"} if restart else {}), **(extra_env or {})},
+                         stderr_mode="a")
 
 
 def planned_exit(cfg: RunConfig, role: str) -> dict[int, str]:
@@ -58,14 +53,14 @@ def planned_exit(cfg: RunConfig, role: str) -> dict[int, str]:
     return codes
 
 
-def run_with_faults(cfg: RunConfig, start_server: bool, progress=None) -> dict:
+def run_with_faults(cfg: RunConfig, start_server: bool, progress=None, empty_out: bool = False) -> dict:
     """tools.launcher.launch with the fault nodes (intruders) as extra processes, planned deaths and
     restarts handled by the watcher, and the fault report added to the summary."""
     out = Path(cfg.out)
     events: list[str] = []
     summary, exit_codes = launch(cfg, start_server, extra_roles=list(cfg.fault_nodes), node_class=FaultNodeProcess,
                                  watch=lambda nodes, cfg_path: _watch(cfg, nodes, cfg_path, out, events),
-                                 progress=progress)
+                                 progress=progress, empty_out=empty_out)
     return add_fault_report(cfg, summary, exit_codes, events)
 
 

@@ -68,7 +68,7 @@ def parse_faults(items, where: str = "faults") -> list[dict]:
 
     if not isinstance(items, list):
         raise UserError(f"{where}: give a list of fault tables ([[faults]] in TOML)")
-    db = BusDatabase()
+    db = BusDatabase.shared()
     out = []
     for i, raw in enumerate(items):
         w = f"{where}[{i}]"
@@ -175,7 +175,11 @@ def runway_with_jumps(runway: str, faults: list[dict]) -> str:
     jumps = [f for f in faults if f["type"] == "mu_jump"]
     if not jumps:
         return runway
-    return ",".join([runway] + [f"{f['at_m']:g}:{f['to']}" for f in sorted(jumps, key=lambda f: f["at_m"])])
+    from plant_sim.config import parse_runway_spec
+
+    # in order along the runway: the jumps among the runway's own segments
+    segments = sorted(parse_runway_spec(runway) + [(float(f["at_m"]), f["to"]) for f in jumps], key=lambda s: s[0])
+    return ",".join(name if i == 0 else f"{x:g}:{name}" for i, (x, name) in enumerate(segments))
 
 
 @dataclass

@@ -19,8 +19,6 @@ import crccheck.crc
 
 from tools.errors import UserError
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DBC = ROOT / "dbc" / "abs_hil.dbc"
 BUSES = ("brake", "actuator")
 TICK_MESSAGES = {"brake": "SIM_TICK", "actuator": "SIM_TICK_ACT"}
 BASE_PERIOD_MS = 1
@@ -36,6 +34,13 @@ class Frame(NamedTuple):
     is_extended: bool = False
     is_remote: bool = False
     is_error: bool = False
+
+
+def default_dbc() -> Path:
+    """The bench's DBC, dbc/abs_hil.dbc, as installed (package data: tools/datafiles.py)."""
+    from tools.datafiles import data_file
+
+    return data_file("dbc/abs_hil.dbc")
 
 
 def _crc8_autosar_table() -> tuple[int, ...]:
@@ -94,7 +99,9 @@ def _compile(message, length: int, data_id: int, e2e: bool, layout, scales: dict
         for i in range(2, length):
             chk.append(f"    r = T[r ^ data[{i}]]")
         chk.append(f"    return T[r ^ (({data_id} + (data[1] & 15)) & 255)] ^ 255")
-        chk += ["", "def crc_ok(data):", "    return crc(data) == data[0]"]
+        # crc_ok: the same table walk inline (every receiver runs it on every frame: one call less each)
+        chk += ["", "def crc_ok(data):", *chk[1:-1],
+                f"    return (T[r ^ (({data_id} + (data[1] & 15)) & 255)] ^ 255) == data[0]"]
     else:
         chk += ["    return 0", "", "def crc_ok(data):", "    return True"]
     namespace = {"T": CRC_TABLE, "from_bytes": int.from_bytes}
@@ -117,6 +124,10 @@ class MessageCodec:
         attrs = message.dbc.attributes if message.dbc else {}
         self.bus = BUSES[int(attrs["Bus"].value)] if "Bus" in attrs else BUSES[0]
         self.data_id = int(attrs["E2EDataId"].value) if "E2EDataId" in attrs else 0
+        # an ECU service's transport frame (UDS over ISO-TP, XCP on CAN): not a cyclic signal message; None else
+        self.service = _enum_attribute(message, "EcuService")
+        if self.service == "None":
+            self.service = None
         names = {s.name for s in message.signals}
         self.e2e = set(E2E_SIGNALS) <= names
         self.signal_names = tuple(s.name for s in message.signals if s.name not in E2E_SIGNALS)
@@ -185,12 +196,27 @@ class MessageCodec:
         return period > 0 and tick % period == 0
 
 
+def _enum_attribute(message, name: str) -> str | None:
+    """A message's value of an ENUM attribute, as its choice's name (its default if unset), or None if undefined."""
+    dbc = message.dbc
+    attr = dbc.attributes.get(name) if dbc else None
+    if attr is not None:
+        choices = attr.definition.choices
+        return choices[attr.value] if isinstance(attr.value, int) else str(attr.value)
+    return None
+
+
+SERVICE_KINDS = ("UdsPhysicalRequest", "UdsResponse", "UdsFunctionalRequest", "XcpCmd", "XcpRes", "XcpBroadcast")
+
+
 class BusDatabase:
-    """The DBC, loaded once per process."""
+    """The DBC, loaded once per process. `sent_by`/`received_by` are a node's cyclic signal messages (its control
+    loop's contract); the transport frames of its ECU services (UDS, XCP) are `services_of`."""
 
     _cache: dict = {}
 
-    def __init__(self, path: Path = DEFAULT_DBC) -> None:
+    def __init__(self, path: Path | None = None) -> None:
+        path = path or default_dbc()
         try:
             self.db = cantools.database.load_file(str(path))
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
@@ -200,8 +226,9 @@ class BusDatabase:
         self.by_name = {c.name: c for c in self.by_id.values()}
 
     @classmethod
-    def shared(cls, path: Path = DEFAULT_DBC) -> "BusDatabase":
+    def shared(cls, path: Path | None = None) -> "BusDatabase":
         """One database per process and file (loading and compiling the DBC costs ~50 ms)."""
+        path = path or default_dbc()
         key = str(Path(path).resolve())
         if key not in cls._cache:
             cls._cache[key] = cls(path)
@@ -211,10 +238,22 @@ class BusDatabase:
         return self.by_name[name]
 
     def sent_by(self, node: str) -> list[MessageCodec]:
-        return sorted((c for c in self.by_id.values() if node in c.senders), key=lambda c: c.frame_id)
+        return sorted((c for c in self.by_id.values() if node in c.senders and c.service is None),
+                      key=lambda c: c.frame_id)
 
     def received_by(self, node: str) -> list[MessageCodec]:
-        return sorted((c for c in self.by_id.values() if node in c.receivers), key=lambda c: c.frame_id)
+        return sorted((c for c in self.by_id.values() if node in c.receivers and c.service is None),
+                      key=lambda c: c.frame_id)
+
+    def services_of(self, node: str, kind: str | None = None) -> list[MessageCodec]:
+        """The ECU-service frames `node` sends or receives (of one `kind` of SERVICE_KINDS, if given)."""
+        return sorted((c for c in self.by_id.values() if c.service is not None and (kind is None or c.service == kind)
+                       and (node in c.senders or node in c.receivers)), key=lambda c: c.frame_id)
+
+    @property
+    def cyclic(self) -> list[MessageCodec]:
+        """Every message but the ECU-service frames, by id."""
+        return sorted((c for c in self.by_id.values() if c.service is None), key=lambda c: c.frame_id)
 
     def buses_of(self, node: str) -> list[str]:
         used = {c.bus for c in self.sent_by(node)} | {c.bus for c in self.received_by(node)}
@@ -313,17 +352,22 @@ class RxValidator:
         entry.rejected[reason] += 1
         self.frames_rejected += 1
 
-    def counter_reason(self, entry: MessageRx, data: bytes) -> str | None:
+    def commit_counted(self, entry: MessageRx, data: bytes, tick: int) -> MessageRx | None:
+        """The E2E alive counter check, the one of every path (plain E2E frames here, SecOC-secured ones from
+        tools.secoc once authentic): accepted and stored if the counter moved on by exactly 1 since the last
+        intact frame of the message (or it is the first), else refused as repeated or skipped."""
         counter = data[1] & 0xF
         last = entry.last_counter
         entry.last_counter = counter
-        if last is not None:
-            delta = (counter - last) & 0xF
-            if delta == 0:
-                return "counter_repeated"
-            if delta != 1:
-                return "counter_skipped"
-        return None
+        if last is not None and (counter - last) & 0xF != 1:
+            self.reject(entry, "counter_repeated" if counter == last else "counter_skipped")
+            return None
+        entry.codec.decode_into(data, entry.values)       # commit, inline: the per-frame path
+        entry.last_ok_tick = tick
+        entry.accepted += 1
+        if self.e2e is not None:
+            self._e2e_commit(entry, tick)
+        return entry
 
     def commit(self, entry: MessageRx, data: bytes, tick: int) -> MessageRx:
         entry.codec.decode_into(data, entry.values)
@@ -332,6 +376,19 @@ class RxValidator:
         if self.e2e is not None:
             self._e2e_commit(entry, tick)
         return entry
+
+    def reset(self) -> None:
+        """Receive state afresh (the node's ECU reset: receive buffers are RAM); its counts are the bench's and
+        stay. The values dicts are kept (the controller's inputs point at them), their values back to 0."""
+        for entry in self.rx.values():
+            values = entry.values
+            for k in values:
+                values[k] = 0
+            entry.last_counter = entry.last_ok_tick = entry.base_tick = None
+            entry.state, entry.next_window, entry.credit, entry.errors, entry.ok_run = E2E_INIT, 0, 0, 0, 0
+            entry.pending.clear()
+        if self.secoc is not None:
+            self.secoc.last_fv = dict.fromkeys(self.secoc.last_fv)
 
     def _e2e_commit(self, entry: MessageRx, tick: int) -> None:
         if entry.base_tick is None:
@@ -371,20 +428,10 @@ class RxValidator:
                 return None
             if entry.secured is not None:
                 return self.secoc.accept(self, entry, data, tick, *entry.secured)
-            counter = data[1] & 0xF
-            last = entry.last_counter
-            entry.last_counter = counter
-            if last is not None and (counter - last) & 0xF != 1:
-                self.reject(entry, "counter_repeated" if counter == last else "counter_skipped")
-                return None
-        elif entry.secured is not None:
+            return self.commit_counted(entry, data, tick)
+        if entry.secured is not None:
             return self.secoc.accept(self, entry, data, tick, *entry.secured)
-        entry.codec.decode_into(data, entry.values)
-        entry.last_ok_tick = tick
-        entry.accepted += 1
-        if self.e2e is not None:
-            self._e2e_commit(entry, tick)
-        return entry
+        return self.commit(entry, data, tick)
 
     def run_state_machine(self, entry: MessageRx, tick: int) -> None:
         """Close the E2E windows (message cycles) completed by `tick`, moving the state machine on."""

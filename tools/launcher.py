@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -36,13 +37,17 @@ def node_env(extra: dict | None = None) -> dict:
 
 
 class NodeProcess:
-    def __init__(self, role: str, cfg_path: Path, out: Path) -> None:
+    """One node as a child process (`python -m tools.nodes ROLE RUN_CONFIG`), its stderr in OUT/node-ROLE.stderr.log
+    (appended to with `stderr_mode` "a": a restarted node keeps its first life's lines)."""
+
+    def __init__(self, role: str, cfg_path: Path, out: Path, extra_env: dict | None = None,
+                 stderr_mode: str = "w") -> None:
         self.role = role
         self.stderr_path = out / f"node-{role}.stderr.log"
-        self._stderr = open(self.stderr_path, "w")
+        self._stderr = open(self.stderr_path, stderr_mode)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "tools.nodes", role, str(cfg_path)],
-            stdout=subprocess.PIPE, stderr=self._stderr, start_new_session=True, env=node_env(),
+            stdout=subprocess.PIPE, stderr=self._stderr, start_new_session=True, env=node_env(extra_env),
         )
 
     def wait_ready(self, timeout: float) -> None:
@@ -92,17 +97,24 @@ class NodeDied(Exception):
         super().__init__(f"node {node.role} (pid {node.proc.pid}) exited with code {code}")
 
 
-class BusServer:
-    """The default bus's relay process, on a Unix socket in a private temporary directory."""
+def _socket_place(path: str | None) -> tuple[str | None, str]:
+    """(private folder or None, socket path): the user's `path` (--bus-socket), else one in a new private folder."""
+    if path:
+        return None, os.path.abspath(path)
+    folder = tempfile.mkdtemp(prefix="abs-hil-bus-")
+    return folder, os.path.join(folder, "bus.sock")
 
-    def __init__(self, realtime: bool = False) -> None:
-        self.dir = tempfile.mkdtemp(prefix="abs-hil-bus-")
-        self.path = os.path.join(self.dir, "bus.sock")
+
+class BusServer:
+    """The default bus's relay process, on a Unix socket in a private temporary directory (or at `path`)."""
+
+    def __init__(self, realtime: bool = False, path: str | None = None) -> None:
+        self.dir, self.path = _socket_place(path)
         read_fd, write_fd = os.pipe()
         # the server also watches a pipe of ours: its other end closes when we die, on any system
         self._parent_r, self._parent_w = os.pipe()
-        args = [sys.executable, "-m", "tools.busserver", self.path, str(write_fd), str(self._parent_r),
-                "--remove-dir"] + (["--realtime"] * realtime)
+        args = [sys.executable, "-m", "tools.busserver", self.path, str(write_fd), str(self._parent_r)] + (
+            ["--remove-dir"] * (self.dir is not None)) + (["--realtime"] * realtime)
         from tools.lifecycle import child_env
 
         self.proc = subprocess.Popen(args, pass_fds=(write_fd, self._parent_r), start_new_session=True,
@@ -131,52 +143,43 @@ class BusServer:
         if self._parent_w is not None:
             os.close(self._parent_w)
             self._parent_w = None
-        shutil.rmtree(self.dir, ignore_errors=True)
+        _remove_place(self.dir, self.path)
 
 
 class HostedBus:
-    """The default bus of a lockstep run, hosted by the plant node: a private folder for its socket (the plant
-    listens there and removes the socket; the folder goes here)."""
+    """The default bus of a lockstep run, hosted by the plant node: a private folder for its socket, or the
+    user's path (the plant listens there and removes the socket; the private folder goes here)."""
 
     realtime_setup = None
 
-    def __init__(self) -> None:
-        self.dir = tempfile.mkdtemp(prefix="abs-hil-bus-")
-        self.path = os.path.join(self.dir, "bus.sock")
+    def __init__(self, path: str | None = None) -> None:
+        self.dir, self.path = _socket_place(path)
 
     def stop(self) -> None:
-        shutil.rmtree(self.dir, ignore_errors=True)
+        _remove_place(self.dir, self.path)
 
 
-RUN_MARKERS = ("run_config.json", "summary.json")
-
-
-def is_run_folder(out: Path) -> bool:
-    return out.is_dir() and any((out / m).exists() for m in RUN_MARKERS)
-
-
-def claim_out(out: Path, overwrite: bool) -> None:
-    """`--out` of a command line run: a new or empty folder, or (with --overwrite) an earlier run's folder,
-    emptied first so that no file of the earlier run (a bus.asc beside the new bus.log) is left in it."""
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file: give a folder")
-    if not is_run_folder(out):
+def _remove_place(folder: str | None, path: str) -> None:
+    """A bus's socket, gone with the bus (in case its process could not remove it), and its private folder."""
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
         return
-    if not overwrite:
-        raise UserError(f"--out {out} holds an earlier run: add --overwrite to replace it, or give another folder")
-    for entry in out.iterdir():
-        try:
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
-        except OSError as exc:
-            raise UserError(f"cannot clear --out {out} ({entry.name}: {exc.strerror}); remove it by hand") from exc
+    try:
+        if stat.S_ISSOCK(os.lstat(path).st_mode):
+            os.unlink(path)
+    except OSError:
+        pass
 
 
-def prepare_out(out: Path) -> Path:
+def prepare_out(out: Path, empty: bool = False) -> Path:
+    """The run's folder, after the run's checks: emptied first when `empty` (a command line's --overwrite of
+    earlier work, tools/outdir.py), writable, without the files of an earlier incarnation of this run."""
     from tools.progress import writable_folder
 
+    if empty:
+        from tools.outdir import clear_out
+
+        clear_out(out)
     writable_folder(str(out))
     for stale in list(out.glob("node-*.json")) + list(out.glob("node-*.stderr.log")) + [out / "summary.json"]:
         stale.unlink(missing_ok=True)
@@ -222,23 +225,27 @@ def follow_progress(plant: NodeProcess, progress) -> "threading.Thread":
     return thread
 
 
-def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, watch=None, progress=None):
+def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, watch=None, progress=None,
+           empty_out: bool = False):
     """Start the bus server (if asked), the controllers and `extra_roles`, then the plant; watch them with
     `watch(nodes, cfg_path)` (default: stop at the first unexpected death); stop them all; write the summary.
-    `progress(simulated seconds)` is called as the plant's time advances. Returns (summary, exit code per role)."""
+    `progress(simulated seconds)` is called as the plant's time advances; `empty_out`: prepare_out's. Returns
+    (summary, exit code per role)."""
     node_class = node_class or NodeProcess
     preflight(cfg)                   # the user's mistakes before anything is written or started
-    out = prepare_out(Path(cfg.out))
+    out = prepare_out(Path(cfg.out), empty_out)
     # A lockstep run hosts the default bus in the plant's process (tools.canbus.HostLink); real time keeps the
     # relay in a process of its own, at its own real-time priority.
     hosted = start_server and not cfg.realtime
-    server = (HostedBus() if hosted else BusServer(realtime=cfg.realtime)) if start_server else None
+    server = (HostedBus(cfg.bus_socket) if hosted else BusServer(cfg.realtime, cfg.bus_socket)) if start_server \
+        else None
     if server is not None:
         for spec in cfg.buses.values():
             spec["kwargs"] = {**spec.get("kwargs", {}), "socket": server.path}
     if hosted:
         cfg.bus_host = server.path
-        cfg.bus_host_clients = len(cfg.controller_roles) + len(extra_roles)
+        cfg.bus_host_remove_dir = server.dir is not None
+        cfg.bus_host_nodes = list(cfg.controller_roles) + list(extra_roles)
         for spec in cfg.buses.values():          # the others start with the plant: wait for its socket as long
             spec["kwargs"]["connect_timeout"] = READY_TIMEOUT_S      # as for a node to get ready
     cfg_path = out / "run_config.json"
@@ -247,20 +254,24 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     failure: str | None = None
     interrupted = False
     started = time.monotonic()
-    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
     follower = None
     try:
-        if hosted:                       # all at once: the others connect as soon as the plant listens
-            plant = node_class("plant", cfg_path, out)
-            nodes.append(plant)
         for role in list(cfg.controller_roles) + list(extra_roles):
             nodes.append(node_class(role, cfg_path, out))
+        if hosted:
+            # all at once: the others connect as soon as the plant listens; the plant starts time once the nodes
+            # started here (these pids) have joined, whoever else (a listener) is on the bus
+            from tools.nodes.process import NODE_PIDS_ENV
+
+            pids = ",".join(f"{n.role}:{n.proc.pid}" for n in nodes)
+            nodes.insert(0, node_class("plant", cfg_path, out, extra_env={NODE_PIDS_ENV: pids}))
         for node in nodes:
             node.wait_ready(READY_TIMEOUT_S)
         if not hosted:
-            plant = node_class("plant", cfg_path, out)
-            nodes.insert(0, plant)
-            plant.wait_ready(READY_TIMEOUT_S)
+            nodes.insert(0, node_class("plant", cfg_path, out))
+            nodes[0].wait_ready(READY_TIMEOUT_S)
+        plant = nodes[0]
         follower = follow_progress(plant, progress)
         failure = watch(nodes, cfg_path) if watch else _watch(nodes)
     except NodeDied as exc:
@@ -283,7 +294,7 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     return finish_run(cfg, out, wall, "multi-process", exit_codes, failure, interrupted, extra), exit_codes
 
 
-def _raise_interrupt(_signum, _frame):
+def raise_interrupt(_signum, _frame):
     raise KeyboardInterrupt
 
 
@@ -323,6 +334,8 @@ def _describe_death(node: NodeProcess) -> str:
         code = node.proc.poll()
     tail = node.last_stderr()
     msg = f"node {node.role} (pid {node.proc.pid}) exited with code {code}"
+    if tail and "\n" not in tail:             # the node said what happened in one line
+        return f"{msg}: {tail}"
     return msg + (f"; last stderr lines:\n{tail}" if tail else "")
 
 
@@ -360,6 +373,7 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
             "rejected_by_reason": st.get("rejected_by_reason", {}),
             "cpu_time_s": st.get("cpu_time_s"),
             "peak_rss_kb": st.get("peak_rss_kb"),
+            **({"xcp": st["xcp"]} if "xcp" in st else {}),
         })
     first_bus = next(iter(cfg.buses.values()), {})
     metrics = dict(plant.get("metrics") or {})
@@ -372,6 +386,7 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
         "runway": cfg.runway,
         "initial_speed_mps": cfg.speed,
         "abs": cfg.abs_variant if cfg.mode == "run" else "siggen",
+        "abs_runway": _abs_runway_line(cfg),
         "ema": cfg.ema_variant,
         "sim_time_s": plant.get("sim_time_s"),
         "wall_time_s": round(wall_time_s, 3),
@@ -393,7 +408,11 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
         "nodes": nodes,
         "failure": failure,
         "interrupted": interrupted,
-        "outputs": {"bus_log": cfg.log_name, "plant_csv": "plant.csv", "signals_csv": "signals.csv"},
+        "outputs": {"bus_log": cfg.log_name, "plant_csv": "plant.csv", "signals_csv": "signals.csv"} if cfg.record == "full"
+        else {"plant_csv": "plant.csv (every 10 ms)"},
+        "record": cfg.record,
+        # every change of a characteristic by XCP (tools/nodes/xcp_slave.py), in the order of simulated time
+        "calibration_changes": calibration_changes(stats),
     }
     if "jitter" in plant:
         summary["tick_jitter_ms"] = plant["jitter"]
@@ -402,6 +421,13 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
         setup = {role: st["realtime_setup"] for role, st in stats.items() if st.get("realtime_setup")}
         setup.update((extra or {}).get("realtime_setup", {}))
         summary["realtime_setup"] = setup
+        from tools.hoststall import mark
+
+        watch = plant.get("host_watch") or {}
+        stalls = plant.get("host_stalls", []) + watch.get("silences", [])
+        summary["host_stalls"] = sorted(stalls, key=lambda s: s["t_s"])
+        summary["failsafe_episodes"] = mark(watch.get("failsafe_episodes", []), summary["host_stalls"],
+                                            (cfg.e2e or {}).get("window", 10))
     if plant.get("bus_load"):
         summary["bus_load"] = plant["bus_load"]
     if cfg.mode == "ema-bench":
@@ -413,6 +439,23 @@ def finish_run(cfg: RunConfig, out: Path, wall_time_s: float, transport_mode: st
         summary.update(ideal_stop(cfg, metrics.get("v_cutout_mps")))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _abs_runway_line(cfg: RunConfig) -> str | None:
+    from tools.nodes.build import abs_runway_line
+
+    return abs_runway_line(cfg)
+
+
+def calibration_changes(stats: dict) -> list[dict]:
+    """The nodes' calibration changes, by tick; a change a campaign's calibration step made (the plant's scripted
+    master names it, tools/nodes/xcp_master.py) is marked who = "campaign"."""
+    steps = {(s["ecu"], s["name"], s["tick"]) for s in stats.get("plant", {}).get("calibration_steps", [])}
+    changes = [c for st in stats.values() for c in st.get("calibration_changes", [])]
+    for c in changes:
+        if (c["ecu"], c["name"], c["tick"]) in steps:
+            c["who"] = "campaign"
+    return sorted(changes, key=lambda c: (c["tick"], c["ecu"]))
 
 
 def ideal_stop(cfg: RunConfig, v_cutout: float | None = None) -> dict:

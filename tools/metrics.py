@@ -5,7 +5,9 @@ Definitions (docs/firmware.md repeats them):
 * ``rms_error_kg`` / ``max_error_kg``: RMS / max of |actual - reference|.
 * ``phase_lag_ms``: the lag (ms) maximising the cross-correlation of the mean-removed reference (a fixed
   window trimmed by the maximum lag at both ends) with the shifted actual (positive: the actual lags),
-  refined by a parabola through the three best lags.
+  refined by a parabola through the three best lags. Undefined (nan, null in summary.json) when the maximum is
+  at the window's edge (no lag within +-200 ms explains the actual: a braking run's command is no tracking
+  signal) or the reference is constant (nothing to lag), never the window's limit.
 * ``chattering_index``: RMS of the second difference x[k+1] - 2 x[k] + x[k-1] of a signal sampled at the
   1 ms base tick, in the signal's unit. A smooth 2 Hz, 40 kg-amplitude sine has 0.006 kg; a 1 kg
   sample-to-sample alternation has 4 kg. Applied to the actual pressure (kg) and the current command (A).
@@ -49,15 +51,18 @@ def phase_lag_ms(ref: Sequence[float], act: Sequence[float], dt: float, max_lag_
     if kmax < 1:
         return math.nan
     lags = np.arange(-kmax, kmax + 1)
+    if np.ptp(np.asarray(ref, float)[kmax: n - kmax]) == 0:
+        return math.nan                     # a constant reference: no lag to find
     rw = r[kmax: n - kmax]                  # one fixed window of the reference against shifted actuals
     c = np.array([np.dot(rw, a[kmax + k: n - kmax + k]) for k in lags])
     i = int(np.argmax(c))
+    if i in (0, len(c) - 1):
+        return math.nan                     # the peak is the window's limit, not a lag
     frac = 0.0
-    if 0 < i < len(c) - 1:
-        y0, y1, y2 = c[i - 1], c[i], c[i + 1]
-        den = y0 - 2 * y1 + y2
-        if den != 0:
-            frac = 0.5 * (y0 - y2) / den
+    y0, y1, y2 = c[i - 1], c[i], c[i + 1]
+    den = y0 - 2 * y1 + y2
+    if den != 0:
+        frac = 0.5 * (y0 - y2) / den
     return float((lags[i] + frac) * dt * 1e3)
 
 

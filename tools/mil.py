@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 import os
 import resource
+import signal
 import time
 from pathlib import Path
 
-from tools.frames import BUSES, BusDatabase
-from tools.launcher import finish_run, preflight, prepare_out
+from tools.frames import BASE_PERIOD_MS, BUSES, BusDatabase
+from tools.launcher import finish_run, preflight, prepare_out, raise_interrupt
 from tools.nodes import build, engine
 from tools.scenario import RunConfig
 
@@ -55,10 +56,10 @@ def check_mil_faults(cfg: RunConfig) -> None:
                         "--mil (mil = false in a campaign)")
 
 
-def run_mil(cfg: RunConfig, progress=None) -> dict:
+def run_mil(cfg: RunConfig, progress=None, empty_out: bool = False) -> dict:
     check_mil_faults(cfg)
     preflight(cfg)
-    out = prepare_out(Path(cfg.out))
+    out = prepare_out(Path(cfg.out), empty_out)
     cfg.save(out / "run_config.json")
     db = BusDatabase.shared()
     started = time.monotonic()
@@ -66,6 +67,10 @@ def run_mil(cfg: RunConfig, progress=None) -> dict:
     controllers: list = []
     links: list = []
     loop_s = None
+    failure = failed_role = None
+    interrupted = False
+    # a stop signal ends the run like Ctrl-C (the launcher's way): closed, summarised, its log kept
+    previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         virtual = any(spec.get("interface") == "virtual" for spec in cfg.buses.values())
         if virtual:
@@ -85,7 +90,14 @@ def run_mil(cfg: RunConfig, progress=None) -> dict:
             loop_started = time.monotonic()
             engine.run_inprocess(plant, controllers, _ticking(progress) if progress else (lambda: False))
             loop_s = time.monotonic() - loop_started
+    except KeyboardInterrupt:            # Ctrl-C: the run so far, closed and summarised like a finished one
+        interrupted = True
+    except build.LawFailed as exc:       # the run ends there, as the node process would
+        failed_role = exc.role
+        failure = f"node {exc.role}: {exc} at {plant.ticks * BASE_PERIOD_MS / 1000:.3f} s simulated"
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         shared = {"pid": os.getpid(), "cpu_time_s": round(time.process_time(), 3),   # one process for all
                   "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "wall_time_s": round(time.monotonic() - started, 3)}
@@ -97,8 +109,8 @@ def run_mil(cfg: RunConfig, progress=None) -> dict:
         for link in links:
             link.close()
     wall = time.monotonic() - started
-    codes = {"plant": 0, **{node.name: 0 for node in controllers}}
-    summary = finish_run(cfg, out, wall, "mil", codes, None, False)
+    codes = {"plant": 0, **{node.name: 1 if node.name == failed_role else 0 for node in controllers}}
+    summary = finish_run(cfg, out, wall, "mil", codes, failure, interrupted)
     if cfg.faults:
         from tools.faultrun import add_fault_report
 

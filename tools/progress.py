@@ -11,18 +11,26 @@ import threading
 import time
 
 ENV = "ABS_HIL_PROGRESS"
+WRITE_PROBE = ".write-test-"        # writable_folder's probe file (tools/outdir.py does not count it)
 PLAIN_EVERY_S = 5.0
 
 
 def mode(quiet: bool = False, stream=None) -> str | None:
-    """"bar", "plain" or None (off) for this process's stderr."""
+    """"bar", "plain" or None (off) for this process's stderr: a bar on a terminal that reports its width, plain
+    lines on one that does not (a pseudo-terminal of 0 columns, where a bar would print nothing)."""
     stream = stream or sys.stderr
     setting = os.environ.get(ENV, "")
     if quiet or setting == "0":
         return None
     if setting == "plain" or setting.startswith("file:"):
         return "plain"
-    return "bar" if hasattr(stream, "isatty") and stream.isatty() else None
+    if not (hasattr(stream, "isatty") and stream.isatty()):
+        return None
+    try:
+        width = os.get_terminal_size(stream.fileno()).columns
+    except (OSError, ValueError, AttributeError):
+        width = 0
+    return "bar" if width > 0 else "plain"
 
 
 def plain_line(text: str) -> None:
@@ -193,9 +201,9 @@ def writable_folder(path: str) -> None:
         raise UserError(f"--out {folder} is a file: give a folder")
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / ".write-test"
+        probe = folder / f"{WRITE_PROBE}{os.getpid()}"     # per process: nodes sharing a folder start at once
         probe.write_text("")
-        probe.unlink()
+        probe.unlink(missing_ok=True)
     except OSError as exc:
         raise UserError(f"cannot write to --out {folder}: {exc.strerror}; pick a writable folder") from None
 

@@ -21,21 +21,26 @@ _T, _VX, _SLIP, _MU, _P, _X, _SLIP2, _MU2, _I, _WOW = 0, 1, 3, 4, 6, 7, 9, 10, 1
 
 
 WHEEL_LOCK_SLIP = 0.95     # "wheel lock": slip at or above this
+FAILSAFE_MODE = 3          # ABS_STATUS.Mode FAILSAFE_PILOT (DBC value table)
 
 
 class _Segment:
     """Slip metrics of one runway segment, over the samples with the aircraft on it (plant truth x)."""
 
     __slots__ = ("x_start", "preset", "lambda_star", "lambda_max", "mu_star", "t_enter", "v_enter", "max_slip_10",
-                 "max_slip_active", "time_above_10", "time_above_active", "t_last_above", "lock_s")
+                 "max_slip_active", "time_above_10", "time_above_active", "t_last_above", "lock_s", "t_settled",
+                 "max_slip_settled")
 
-    def __init__(self, seg) -> None:
+    def __init__(self, seg, first: bool) -> None:
         self.x_start, self.preset = seg.x_start, seg.preset
         self.lambda_star, self.lambda_max, self.mu_star = seg.lambda_star, seg.lambda_max, seg.mu_star
         self.t_enter = self.v_enter = None
-        self.max_slip_10 = self.max_slip_active = math.nan
+        self.max_slip_10 = self.max_slip_active = self.max_slip_settled = math.nan
         self.time_above_10 = self.time_above_active = 0.0
         self.t_last_above = None
+        # "settled": from the first sample under the surface's bound on (a later segment entered with the slip above
+        # its bound, a jump to lower friction, first needs the time a released brake takes); the first segment at once
+        self.t_settled = 0.0 if first else None
         self.lock_s = 0.0
 
     def result(self, dt: float, v_cut) -> dict:
@@ -48,6 +53,9 @@ class _Segment:
                 "time_above_lambda_max_active_s": self.time_above_active if active else None,
                 "recovery_s": (0.0 if self.t_last_above is None else self.t_last_above + dt - self.t_enter)
                 if active and self.t_enter is not None else None,
+                "first_recovery_s": (self.t_settled - self.t_enter if self.t_settled is not None else None)
+                if active and self.t_enter is not None else None,
+                "max_slip_settled_active": self.max_slip_settled if active else None,
                 "wheel_lock_s": self.lock_s if active else None}
 
 
@@ -70,7 +78,8 @@ class BrakingMetrics:
         self.slip_err2 = 0.0
         self.mu_norm_sum = 0.0
         self._t_prev: float | None = None
-        self.segments = [_Segment(s) for s in runway.segments]
+        self.segments = [_Segment(s, k == 0) for k, s in enumerate(runway.segments)]
+        self.failsafe_s = 0.0
         self._seg_x = [s.x_start for s in runway.segments]
         self._seg_k = 0                   # the segment under the aircraft (x only grows: no search per row)
         self.ref, self.act, self.cmd = array("d"), array("d"), array("d")
@@ -89,7 +98,7 @@ class BrakingMetrics:
         self._seg_k = k
         return self.segments[k]
 
-    def add(self, row, p_cmd: float, i_cmd: float) -> None:
+    def add(self, row, p_cmd: float, i_cmd: float, abs_mode: float | None = None) -> None:
         t, v = row[_T], row[_VX]
         if not row[_WOW] and (self.airborne_max_p is None or row[_P] > self.airborne_max_p):
             self.airborne_max_p = row[_P]
@@ -114,11 +123,17 @@ class BrakingMetrics:
                 self.time_above_active += dt
                 seg.time_above_active += dt
                 seg.t_last_above = t
+            elif seg.t_settled is None:
+                seg.t_settled = t
+            if seg.t_settled is not None and not slip <= seg.max_slip_settled:
+                seg.max_slip_settled = slip
             if slip >= WHEEL_LOCK_SLIP:
                 self.lock_s += dt
                 seg.lock_s += dt
         elif v_cut is not None and self.cutout_t is None:
             self.cutout_t, self.cutout_x = t, row[_X]
+        if abs_mode == FAILSAFE_MODE:
+            self.failsafe_s += dt
         if v > V_MIN_MPS:
             if not slip <= self.max_slip_10:
                 self.max_slip_10 = slip
@@ -150,6 +165,11 @@ class BrakingMetrics:
                "time_above_lambda_max_active_s": self.time_above_active if active else None,
                "max_slip_ratio_active": self.max_ratio_active if active else None,
                "wheel_lock_time_s": self.lock_s if active else None,
+               "max_slip_settled_active": max((s["max_slip_settled_active"] for s in segs
+                                               if s["max_slip_settled_active"] is not None
+                                               and math.isfinite(s["max_slip_settled_active"])), default=None)
+               if active else None,
+               "failsafe_time_s": self.failsafe_s,
                "jump_recovery_s": max(later) if later else None,
                "slip_rms_error": math.sqrt(self.slip_err2 / self.n_braking) if self.n_braking else None,
                "mu_utilisation": self.mu_norm_sum / self.n_braking if self.n_braking else None,
@@ -174,7 +194,7 @@ class BenchMetrics:
         self.t_first: float | None = None
         self.t_last: float | None = None
 
-    def add(self, row, p_cmd: float, i_cmd: float) -> None:
+    def add(self, row, p_cmd: float, i_cmd: float, abs_mode: float | None = None) -> None:
         t = row[_T]
         if t < self.settle_s - 1e-9:
             return
@@ -189,7 +209,7 @@ class BenchMetrics:
     def result(self, dt: float) -> dict:
         if len(self.ref) < 3:
             return {"ema_bench": f"too short for metrics: run longer than the settle time ({self.settle_s:g} s)"}
-        out = _tracking(self.ref, self.act, self.cmd, dt, current=self.current, r_ohm=self.r_ohm)
+        out = _finite(_tracking(self.ref, self.act, self.cmd, dt, current=self.current, r_ohm=self.r_ohm))
         out["metrics_window_s"] = [self.settle_s, round(self.t_last, 3)]
         return out
 
@@ -205,8 +225,9 @@ def _tracking(ref, act, cmd, dt: float, prefix: str = "", current=None, r_ohm: f
     cur = [current[k] for k in keep] if current is not None else None
     m = tm.tracking_metrics(None, r, a, c, dt, current=cur, r_ohm=r_ohm)
     if prefix:
+        # a braking run's command follows the wheels, not a tracking signal: no lag to measure (docs/campaigns.md)
         return {"pressure_rms_error_kg": m["rms_error_kg"], "pressure_max_error_kg": m["max_error_kg"],
-                "phase_lag_ms": m["phase_lag_ms"], "chattering_p_kg": m["chattering_p_kg"],
+                "phase_lag_ms": None, "chattering_p_kg": m["chattering_p_kg"],
                 "chattering_i_a": m["chattering_i_a"]}
     out = {"rms_error_kg": m["rms_error_kg"], "max_error_kg": m["max_error_kg"], "phase_lag_ms": m["phase_lag_ms"],
            "chattering": m["chattering_p_kg"], "chattering_current_a": m["chattering_i_a"],

@@ -14,6 +14,8 @@ EMA_VARIANTS = ("pftsmc-fuzzy", "pftsmc", "pid", "pid-discrete")
 SIGNALS = ("sine", "triangle", "step")
 PILOT_MAX_KG = 4000.0      # the pilot demand and the signal generator's range (the DBC's PilotDemand tops at 4095.9)
 SAMPLES_PER_PERIOD = 10    # the EMA bench's signal needs this many PRESSURE_CMD frames per period
+RECORDS = ("full", "light")  # what a run writes (RunConfig.record)
+LIGHT_TRUTH_EVERY = 10       # a light run's plant.csv: every 10th tick (10 ms), for plots
 
 
 @dataclass(frozen=True)
@@ -152,8 +154,17 @@ class RunConfig:
     actuator: str = "ema"               # "ema": the EMA node drives the motor; "ideal": EMA bypassed (in-process)
     abs_law: str | None = None          # FILE.py:CLASS, a control law of the user's in place of the ABS firmware
     ema_law: str | None = None          # the same for the EMA
+    bus_socket: str | None = None       # where the run's own default bus listens (--bus-socket; None: a private path)
     bus_host: str | None = None         # lockstep on the default bus: the plant hosts the relay at this socket
-    bus_host_clients: int = 0           # ... and starts once this many other nodes have joined it
+    bus_host_remove_dir: bool = True    # ... in a private folder of the launcher's, which goes with it
+    bus_host_nodes: list = field(default_factory=list)   # ... and starts once these nodes have joined it
+    calibrate: list = field(default_factory=list)   # calibration steps [{at, ecu, set}] (tools/nodes/xcp_master.py)
+    nvm_seed: dict | None = None        # NVM images the ECUs start from, by role (--nvm-from DIR: tools/diag/nvm.py)
+    diag: list = field(default_factory=list)    # a scripted tester's requests ([[scenario.diag]], tools/diag/tester.py)
+    record: str = "full"                # "full": bus.log, signals.csv, plant.csv, bus load; "light": summary metrics
+                                        # (from every tick) and plant.csv every LIGHT_TRUTH_EVERY ticks only
+    recorder: str = "auto"              # where the recorder runs: "auto" (tools/nodes/build.py recorder_process),
+                                        # "process", "inprocess" (a campaign worker: the workers fill the cores)
 
     def bus_spec(self, name: str) -> BusSpec:
         return BusSpec(**self.buses[name])
@@ -187,6 +198,13 @@ class RunConfig:
                 raise UserError(f"pilot profile: demands must be within [0, {PILOT_MAX_KG:g}] kg")
             if any(float(b[0]) < float(a[0]) for a, b in zip(points, points[1:])):
                 raise UserError("pilot profile: times must not decrease; sort the points by t")
+        if Path(self.log_name).name != self.log_name or self.log_name in (".", ".."):
+            raise UserError(f"--log-name {self.log_name}: give a plain file name, the bus log goes into --out "
+                            "(e.g. --log-name bus.asc)")
+        if self.record not in RECORDS:
+            raise UserError(f"record = {self.record!r}: use one of {', '.join(RECORDS)}")
+        if self.recorder not in ("auto", "process", "inprocess"):
+            raise UserError(f"recorder = {self.recorder!r}: use auto, process or inprocess")
         if not self.log_name.endswith((".log", ".asc", ".blf")):
             raise UserError(f"bus log name {self.log_name} has an unknown format: use .log, .asc or .blf")
         if self.faults:

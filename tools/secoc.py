@@ -31,11 +31,11 @@ from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
 from tools.errors import UserError
-from tools.frames import ROOT, BusDatabase, MessageCodec
+from tools.frames import BusDatabase, MessageCodec
 from tools.tomlio import load_toml
 
 
-DEFAULT_KEYS = ROOT / "keys" / "secoc_test_keys.toml"
+DEFAULT_KEYS = "keys/secoc_test_keys.toml"     # shipped (tools/datafiles.py): TEST keys
 MAC_BITS = 24
 FV_TRUNC_BITS = 8
 FV_BITS = 32
@@ -46,8 +46,10 @@ RECENT_MACS = 64              # MACs an Authenticator remembers (a few ticks of 
 
 def load_keys(path: str | Path | None) -> dict[str, bytes]:
     """Keys per authentic PDU name from a TOML file: ``[keys] NAME = "32 hex digits"``."""
-    file = Path(path) if path else DEFAULT_KEYS
-    data = load_toml(file, f"SecOC key file {file} (--secoc-keys; e.g. {DEFAULT_KEYS.relative_to(ROOT)})")
+    from tools.datafiles import data_file
+
+    file = Path(path) if path else data_file(DEFAULT_KEYS)
+    data = load_toml(file, f"SecOC key file {file} (--secoc-keys; e.g. {DEFAULT_KEYS})")
     table = data.get("keys", {})
     if not isinstance(table, dict):
         raise UserError(f"SecOC key file {file}: 'keys' must be a table: write [keys] then NAME = \"32 hex digits\"")
@@ -202,6 +204,7 @@ class SecocRx:
         self.last_fv: dict[str, int | None] = {n: None for n in self.pdus}
         self.by_carrier = {p.carrier.frame_id: p for p in self.pdus.values()}
         self.accepted = dict.fromkeys(self.pdus, 0)
+        self.auth_failures = dict.fromkeys(self.pdus, 0)     # frames whose authenticator did not verify (DTCs)
 
     def secured_ids(self) -> dict[int, tuple[str, SecuredPdu]]:
         """Frame id -> (kind, pdu) for a RxValidator: "in_frame" (authenticator in the frame itself),
@@ -217,7 +220,8 @@ class SecocRx:
 
     def accept(self, rx, entry, data: bytes, tick: int, kind: str, pdu: SecuredPdu):
         """The SecOC part of `RxValidator.accept` for a frame with intact DLC and CRC: authenticate, then the
-        E2E counter; returns the accepted message state or None (the reason counted on `rx`)."""
+        E2E counter (`rx.commit_counted`, the one counter check); returns the accepted message state or None (the
+        reason counted on `rx`)."""
         if kind == "authentic":                      # held until its cryptographic PDU arrives
             entry.pending.append(bytes(data))
             if len(entry.pending) > 4:
@@ -227,12 +231,11 @@ class SecocRx:
         trunc, mac = read_auth(pdu, data)
         if kind == "in_frame":
             reason = self.verify(pdu, pdu.authentic_bytes(data), trunc, mac, tick)
-            if reason is None:
-                reason = rx.counter_reason(entry, data)
             if reason is not None:
+                self.auth_failures[pdu.name] += 1
                 rx.reject(entry, reason)
                 return None
-            return rx.commit(entry, data, tick)
+            return rx.commit_counted(entry, data, tick)
         # carrier of a secured PDU collection: authenticate the newest pending authentic frame it fits
         auth_entry = rx.rx.get(pdu.authentic.frame_id)
         if auth_entry is None:
@@ -247,22 +250,16 @@ class SecocRx:
             if r in ("replay", "freshness"):
                 reason = r
         if matched is None:
+            if auth_entry.pending:                   # a MAC was checked and failed (not a lone carrier)
+                self.auth_failures[pdu.name] += 1
             rx.reject(entry, reason)
             return None
         for other in auth_entry.pending:
             if other is not matched:
                 rx.reject(auth_entry, "unauthenticated")
         auth_entry.pending.clear()
-        carrier_reason = rx.counter_reason(entry, data)
-        if carrier_reason is not None:
-            rx.reject(entry, carrier_reason)
-        else:
-            rx.commit(entry, data, tick)
-        auth_reason = rx.counter_reason(auth_entry, matched)
-        if auth_reason is not None:
-            rx.reject(auth_entry, auth_reason)
-            return None
-        return rx.commit(auth_entry, matched, tick)
+        rx.commit_counted(entry, data, tick)
+        return rx.commit_counted(auth_entry, matched, tick)
 
     def verify(self, pdu: SecuredPdu, authentic: bytes, trunc: int, mac: int, now_tick: int) -> str | None:
         """None if authentic and fresh (and the freshness state moves on), else the reject reason."""

@@ -34,13 +34,15 @@ _SLIP_SH = 16 - sf.ABS_STATUS_SLIP[2]             # 0
 _V_MIN16 = 1 << 15                                # 0.5 m/s: below, slip is reported 0
 _WR_HALF = 1 << (_W_FRAC + 7)
 _REF_FRAC = 28                                    # slip reference and its rate: Q28 (int32, +-8)
+_RL_V16 = 10 << 16                                # rolling-radius learning: above 10 m/s (1 LSB of Omega = 0.01 %)
+_RL_P_RAW = 1 << (16 - _SH_P)                     # and below 1 kg of pressure feedback (no brake torque)
 
 
 class AbsState:
     """Preallocated controller state (mutated in place by step)."""
 
     __slots__ = ("mode", "wow_cnt", "td_cnt", "gnd", "w_low", "ema_ok", "power_up", "lam_star", "qb2", "dmin", "bgain",
-                 "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf", "fr")
+                 "lam_r", "dlam_r", "integ", "e_f", "pilot", "ovf", "fr", "r1", "r2", "rl", "rl_v", "rl_w1", "rl_w2")
 
     def __init__(self) -> None:
         self.mode = TOUCHDOWN_WAIT
@@ -62,6 +64,13 @@ class AbsState:
         self.pilot = 0         # last valid pilot demand, raw
         self.ovf = 0           # count of saturation events (diagnostic)
         self.fr = None         # friction-peak estimator state (firmware.abs.friction)
+        # rolling-radius learning (AbsController._learn_radius): each wheel's effective radius in use, Q24 m
+        self.r1 = 0
+        self.r2 = 0
+        self.rl = -1           # free-rolling samples taken (-1: learning closed for this operation cycle)
+        self.rl_v = 0          # their sums: aircraft speed and each wheel's nominal peripheral speed, m/s Q16
+        self.rl_w1 = 0
+        self.rl_w2 = 0
 
 
 @make_time
@@ -155,6 +164,10 @@ class AbsController:
         self._vcut16 = to_q(cal.num(f"{lg}.v_cutout_mps", 0, 255), 16)
         self._vhyst16 = to_q(cal.num(f"{lg}.v_cutout_hyst_mps", 0, 50), 16)
         self._law = self._law_blf if self.variant == "blf" else self._law_pid
+        # rolling-radius learning (0: off, the nominal radius on both wheels; docs/firmware.md "Rolling radius")
+        self._rl_max = cal.integer(f"{lg}.radius_learn_ms", 0, 10_000, default=0) * 1000 // period_us
+        self._rl_min = max(1, cal.integer(f"{lg}.radius_learn_min_ms", 0, 10_000, default=8) * 1000 // period_us)
+        self._rl_tol16 = to_q(cal.num(f"{lg}.radius_learn_tolerance", 0, 0.5, lo_open=True, default=0.06), 16)
 
     # ------------------------------------------------------------------ API
     def init(self) -> AbsState:
@@ -162,6 +175,8 @@ class AbsController:
         st.mode = TOUCHDOWN_WAIT if self.enabled else OFF
         st.ema_ok = self._ema_rec_n     # the EMA is taken as healthy at power-up (no 50 ms start delay)
         st.fr = self.estimator.init()
+        st.r1 = st.r2 = self._r24
+        st.rl = 0 if self._rl_max else -1
         s = self.estimator.bank[st.fr.cls]
         self.set_slip_targets(st, s.lam_star28, s.lam_max28)
         return st
@@ -211,9 +226,11 @@ class AbsController:
         ws = inputs["WHEEL_SPEED"]
         ac = inputs["AIRCRAFT_SPEED"]
         v16 = ac["Vx"] << _SH_VX
-        r24 = self._r24
-        wr1 = (ws["Omega1"] * r24 + _WR_HALF) >> (_W_FRAC + 8)       # m/s Q16
-        wr2 = (ws["Omega2"] * r24 + _WR_HALF) >> (_W_FRAC + 8)
+        if st.rl >= 0:
+            self._learn_radius(st, flt_ws | flt_ac | flt_es, ac["WeightOnWheels"], ws["Omega1"], ws["Omega2"], v16,
+                               es["PressureFb"])
+        wr1 = (ws["Omega1"] * st.r1 + _WR_HALF) >> (_W_FRAC + 8)     # m/s Q16
+        wr2 = (ws["Omega2"] * st.r2 + _WR_HALF) >> (_W_FRAC + 8)
         wr_min = wr1 if wr1 < wr2 else wr2
         if v16 > _V_MIN16:
             lam = sat32((((v16 - wr_min) << 16) + (v16 >> 1)) // v16)  # select-high slip, Q16
@@ -308,6 +325,39 @@ class AbsController:
             elif wr_min - st.w_low >= self._rise16:
                 st.gnd = 1
         return st.gnd
+
+    def _learn_radius(self, st: AbsState, invalid: int, wow: int, w1: int, w2: int, v16: int, p_raw: int) -> None:
+        """Rolling-radius learning: each wheel's effective radius (tyre radius x tachometer gain) is the one that
+        makes its peripheral speed the aircraft's over the samples in which it rolls freely on the ground before
+        the first brake application of the operation cycle (weight on wheels, no pressure allowed or fed back,
+        above 10 m/s). Learning closes when pressure is allowed, at WOW = 0 (a start in the air: wheels that
+        spun down there and spin up at touchdown are not rolling freely) or after radius_learn_ms; a sample
+        with a wheel off the aircraft's speed by more than the tolerance (braked, slipping, a wrong sensor)
+        discards what was learned. The learned radii apply from radius_learn_min_ms of samples on."""
+        if invalid:
+            return                                   # power-up (first frames on their way) or a lost input
+        if not wow or st.mode != TOUCHDOWN_WAIT or p_raw > _RL_P_RAW:
+            st.rl = -1
+            return
+        if v16 < _RL_V16:
+            return
+        r24 = self._r24
+        wr1 = (w1 * r24 + _WR_HALF) >> (_W_FRAC + 8)
+        wr2 = (w2 * r24 + _WR_HALF) >> (_W_FRAC + 8)
+        tol = (v16 * self._rl_tol16) >> 16
+        if abs(wr1 - v16) > tol or abs(wr2 - v16) > tol:
+            st.r1 = st.r2 = r24
+            st.rl = -1
+            return
+        st.rl_v += v16
+        st.rl_w1 += wr1
+        st.rl_w2 += wr2
+        st.rl += 1
+        if st.rl >= self._rl_min:
+            st.r1 = (r24 * st.rl_v + (st.rl_w1 >> 1)) // st.rl_w1
+            st.r2 = (r24 * st.rl_v + (st.rl_w2 >> 1)) // st.rl_w2
+        if st.rl >= self._rl_max:
+            st.rl = -1
 
     def _enter(self, st: AbsState, lam16: int) -> None:
         """Start the time-varying reference at the measured slip (so z1(0) = 0 < q_b)."""

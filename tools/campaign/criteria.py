@@ -95,3 +95,30 @@ def _eval(node: ast.AST, env: Mapping[str, object]):
     if isinstance(node, ast.Call):
         return _FUNCS[node.func.id](*(_eval(a, env) for a in node.args))
     raise CriterionError(f"{type(node).__name__} is not allowed in a criterion")
+
+
+def margin(expr: str, values: Mapping[str, object]) -> tuple[float | None, float | None]:
+    """(margin, relative margin) of a criterion: how far it is from failing, in the units of its left side: `a <= b`,
+    `a < b`: b - a; `a >= b`, `a > b`: a - b; `a == b`: -|a - b| (0 when it holds exactly); `x and y`: the smaller;
+    relative: the margin over |b| (None when b is 0). (None, None) for anything else (or, not, chains)."""
+    return _margin(parse(expr).body, values)
+
+
+def _margin(node: ast.AST, env: Mapping[str, object]) -> tuple[float | None, float | None]:
+    if isinstance(node, ast.BoolOp) and isinstance(node.op, ast.And):
+        parts = [_margin(v, env) for v in node.values]
+        if any(m is None for m, _ in parts):
+            return None, None
+        worst = min(parts, key=lambda p: p[0] if p[1] is None else p[1])
+        return worst
+    if not (isinstance(node, ast.Compare) and len(node.ops) == 1):
+        return None, None
+    try:
+        a, b = float(_eval(node.left, env)), float(_eval(node.comparators[0], env))
+    except (MissingMetric, TypeError, ValueError):
+        return None, None
+    op = type(node.ops[0])
+    m = {ast.Lt: b - a, ast.LtE: b - a, ast.Gt: a - b, ast.GtE: a - b, ast.Eq: 0.0 - abs(a - b)}.get(op)
+    if m is None:
+        return None, None
+    return m, (m / abs(b) if b != 0 else None)

@@ -50,12 +50,26 @@ METRICS: dict[str, tuple[str, str]] = {
                              "last sample with slip >= its lambda_max (v > v_cutout), the worst jump; 0 if slip stayed "
                              "under; none without a jump reached"),
     "wheel_lock_time_s": ("s", "time with slip >= 0.95 (a locked wheel) while v > v_cutout"),
+    "max_slip_settled_active": ("-", "maximum slip while v > v_cutout, on a runway segment entered with the slip above its "
+                                     "lambda_max (a jump to lower friction) only from the first sample back under it "
+                                     "(the recovery is recovery_s); per segment on a segmented runway"),
+    "recovery_s": ("s", "on a segment after a friction jump: jump_recovery_s of that segment (0 on the first segment and "
+                        "without a jump)"),
+    "recovery_allowed_s": ("s", "on a segment after a friction jump: the released-brake bound (release_bound_s: a copy of "
+                                "the plant from the jump on, the motor driven back at the drive's current limit until the "
+                                "pads are off) + RECOVERY_REACTION_S; 0 on the first segment and without a jump"),
+    "jump_release_bound_s": ("s", "the worst friction jump's released-brake bound (see recovery_allowed_s); none without "
+                                  "a jump reached"),
+    "failsafe_time_s": ("s", "time the ABS spent in FAILSAFE_PILOT (ABS_STATUS.Mode as the bench monitor accepted it)"),
     "mu_utilisation": ("-", "mean of mu / mu*(runway at x) while braking (mean of both wheels)"),
     "airborne_max_pressure_kg": ("kg", "maximum true brake pressure while weight on wheels is false (plant.csv): "
                                        "touchdown protection; none if the wheels were loaded throughout"),
-    "pressure_rms_error_kg": ("kg", "RMS of actual brake pressure (plant) - PRESSURE_CMD (bus)"),
+    "pressure_rms_error_kg": ("kg", "RMS of actual brake pressure (plant) - PRESSURE_CMD (bus); none without 4 "
+                                    "samples of an accepted command"),
     "pressure_max_error_kg": ("kg", "max |actual - commanded pressure|"),
-    "phase_lag_ms": ("ms", "lag of the actual pressure behind the command (cross-correlation peak)"),
+    "phase_lag_ms": ("ms", "EMA bench: lag of the actual pressure behind the command (cross-correlation peak); none "
+                           "when the peak is the +-200 ms window's edge or the command is constant, and in braking runs "
+                           "(no tracking signal)"),
     "chattering_p_kg": ("kg", "chattering index of the actual pressure: RMS of its 2nd difference per 1 ms tick"),
     "chattering_i_a": ("A", "chattering index of the motor current command"),
     "chattering_i_excl_corners_a": ("A", "the same away from the reference's corners (EMA bench, tools/metrics.py)"),
@@ -67,6 +81,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "bus_load_actuator": ("-", "measured load of the actuator bus at 1 Mbit/s"),
     "sim_time_s": ("s", "simulated time"),
     "wall_time_s": ("s", "wall-clock time of the run"),
+    "host_stalls": ("-", "real time: stalls of the host (a plant tick > 2 ms late, a node silent > 2 ms beyond its "
+                         "cycle; summary.json host_stalls, tools/hoststall.py); none in lockstep"),
+    "failsafe_s": ("s", "real time: time the ABS spent in FAILSAFE_PILOT (summary.json failsafe_episodes)"),
+    "failsafe_after_host_stall_s": ("s", "real time: the part of failsafe_s in episodes that began within the E2E "
+                                         "window after a host stall (the machine, not the bench)"),
 }
 # Runs with faults (summary.json faults_report, tools.faultrun.scalar_metrics); none in a run without faults.
 # The fault_* metrics are of the scenario's first fault; fault_detector/fault_reaction are text (report only).
@@ -90,6 +109,18 @@ FAULT_METRICS: dict[str, tuple[str, str]] = {
     "fault_rejected_by_reason": ("text", "rejected frames by reason, e.g. 'crc 12, mac 3' (report only)"),
 }
 METRICS.update(FAULT_METRICS)
+# Diagnostics (tools/diag/checks.py: the run folder's nvm-*.json and diag.json); a scenario's fault_memory and diag
+# fields add their own checks to its criteria
+DIAG_METRICS: dict[str, tuple[str, str]] = {
+    "dtcs_stored": ("-", "DTCs stored (confirmed) in the ECUs' fault memories at the end of the run, both ECUs"),
+    "dtcs_abs": ("text", "the ABS's stored DTCs (report only)"),
+    "dtcs_ema": ("text", "the EMA's stored DTCs (report only)"),
+    "diag_failed": ("-", "scripted tester exchanges that did not get their expected response in time"),
+    "diag_rejected_frames": ("-", "frames of the ECUs' diagnostic ids refused (bad ISO-TP, dropped in a flood)"),
+    "diag_negative": ("-", "negative responses the ECUs sent (NRCs other than 0x78)"),
+    "diag_max_response_ms": ("ms", "the slowest final response of the scripted tester's exchanges (simulated)"),
+}
+METRICS.update(DIAG_METRICS)
 CONSTANTS: dict[str, str] = {
     "lambda_star": "optimal slip of the surface under the aircraft (plant truth; per segment on a segmented runway)",
     "lambda_max": "slip bound of the surface under the aircraft (plant_sim.tyre.LAMBDA_MAX: 0.2 dry, 0.07 icy, else "
@@ -102,7 +133,8 @@ CONSTANTS: dict[str, str] = {
     "v0": "initial speed, m/s",
     "v_cutout": "the ABS calibration's low-speed cut-out (logic.v_cutout_mps), m/s",
 }
-RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
+RUN_ONLY = {"max_slip_settled_active", "recovery_s", "recovery_allowed_s", "jump_release_bound_s", "failsafe_time_s",
+            "stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance_vs_ideal", "max_slip",
             "max_slip_above_10ms", "max_slip_all_speeds",
             "max_slip_active", "time_above_lambda_max_active_s", "slip_rms_error", "time_above_lambda_max_s",
             "mu_utilisation", "airborne_max_pressure_kg", "max_slip_ratio_active", "jump_recovery_s",
@@ -111,7 +143,10 @@ RUN_ONLY = {"stop_time_s", "stop_distance_m", "ideal_stop_distance_m", "distance
 # Evaluated once per runway segment the aircraft reached (a criterion using one of them holds on every segment):
 # the slip metrics and the surface's constants of that segment (summary.json metrics "segments").
 PER_SEGMENT = ("max_slip", "max_slip_active", "time_above_lambda_max_s", "time_above_lambda_max_active_s",
-               "lambda_star", "lambda_max", "mu_star")
+               "lambda_star", "lambda_max", "mu_star", "max_slip_settled_active", "recovery_s", "recovery_allowed_s")
+# What an ABS needs beyond the released-brake bound after a jump to lower friction: to see the slip rise and shed its
+# command (docs/campaigns.md, "Friction jumps")
+RECOVERY_REACTION_S = 0.1
 
 
 def names() -> set[str]:
@@ -157,7 +192,8 @@ _RUN_METRICS = {"max_slip_above_10ms": "max_slip_above_10ms", "max_slip": "max_s
                 "time_above_lambda_max_active_s": "time_above_lambda_max_active_s", "slip_rms_error": "slip_rms_error",
                 "mu_utilisation": "mu_utilisation", "pressure_rms_error_kg": "pressure_rms_error_kg",
                 "max_slip_ratio_active": "max_slip_ratio_active", "jump_recovery_s": "jump_recovery_s",
-                "wheel_lock_time_s": "wheel_lock_time_s",
+                "wheel_lock_time_s": "wheel_lock_time_s", "max_slip_settled_active": "max_slip_settled_active",
+                "failsafe_time_s": "failsafe_time_s",
                 "pressure_max_error_kg": "pressure_max_error_kg", "phase_lag_ms": "phase_lag_ms",
                 "chattering_p_kg": "chattering_p_kg", "chattering_i_a": "chattering_i_a",
                 "airborne_max_pressure_kg": "airborne_max_pressure_kg"}
@@ -180,6 +216,14 @@ def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
         m[key] = summary.get(key)
     if summary.get("faults_report"):
         m.update(fault_metrics(summary["faults_report"]))
+    if "host_stalls" in summary:            # a real-time run
+        episodes = summary.get("failsafe_episodes") or []
+        m["host_stalls"] = len(summary["host_stalls"])
+        m["failsafe_s"] = round(sum(e["duration_s"] for e in episodes), 3)
+        m["failsafe_after_host_stall_s"] = round(sum(e["duration_s"] for e in episodes if e.get("after_host_stall")), 3)
+    from tools.diag.checks import diag_metrics
+
+    m.update(diag_metrics(run_dir))
     for bus, entry in (summary.get("bus_load") or {}).items():
         m[f"bus_load_{bus}"] = entry["load"]
     if cfg.mode == "run":
@@ -204,9 +248,19 @@ def extract(run_dir: str | Path, cache_dir: str | Path | None = None) -> dict:
         for name, key in _RUN_METRICS.items():
             m[name] = run.get(key)
         segs = [s for s in run.get("segments") or [] if s.get("entered_s") is not None]
+        for k, seg in enumerate(segs):
+            bound = seg.get("release_bound_s")
+            seg["recovery_allowed_s"] = 0.0 if k == 0 or bound is None else round(bound + RECOVERY_REACTION_S, 4)
+            if k == 0:
+                seg["recovery_s"] = 0.0
+        later = segs[1:]
+        m["recovery_s"] = max((s.get("recovery_s") or 0.0 for s in later), default=0.0)
+        m["recovery_allowed_s"] = max((s["recovery_allowed_s"] for s in later), default=0.0)
+        bounds = [s["release_bound_s"] for s in later if s.get("release_bound_s") is not None]
+        m["jump_release_bound_s"] = max(bounds) if bounds else None
         if len(segs) > 1:
-            m["segments"] = [{k: s.get(k) for k in ("x_start_m", "preset", "entered_s", "v_enter_mps", "recovery_s",
-                                                    "wheel_lock_s", *PER_SEGMENT)} for s in segs]
+            m["segments"] = [{k: s.get(k) for k in ("x_start_m", "preset", "entered_s", "v_enter_mps", "first_recovery_s",
+                                                    "release_bound_s", "wheel_lock_s", *PER_SEGMENT)} for s in segs]
     else:
         for name, key in _BENCH_METRICS.items():
             m[name] = summary.get(key)

@@ -88,3 +88,34 @@ def overview_figure(summary: dict):
         ax.grid(alpha=0.3, axis="x")
     fig.tight_layout()
     return fig
+
+
+def sensitivity_figures(summary: dict, stop_ratio, slip_ratio):
+    """One figure per dispersed parameter (the scenarios' `design` records): the parameter against the stop over the
+    ideal (left) and the peak slip over lambda_max (right), every scenario a dot, failed ones red. Yields (name,
+    figure) one at a time (the caller saves and closes each before the next is drawn)."""
+    sc = [s for s in summary["scenarios"] if s.get("design")]
+    names = list(dict.fromkeys(k for s in sc for k in s["design"]))
+    ys = [(stop_ratio(s.get("metrics") or {}), slip_ratio(s.get("metrics") or {})) for s in sc]
+    colours = ["tab:green" if s["status"] == "pass" else "tab:red" if s["status"] == "fail" else "tab:orange" for s in sc]
+    for name in names:
+        xs = [s["design"].get(name) for s in sc]
+        categories = sorted({x for x in xs if isinstance(x, str)})
+        if categories:
+            pos = {c: i for i, c in enumerate(categories)}
+            xs = [None if x is None else pos[x] + 0.3 * (((i * 7919) % 101) / 101 - 0.5) if isinstance(x, str) else None
+                  for i, x in enumerate(xs)]
+        fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.4))
+        for ax, k, label, limit in ((axes[0], 0, "stop / ideal", 1.03), (axes[1], 1, "peak slip / λmax", 1.0)):
+            pts = [(x, y[k], c) for x, y, c in zip(xs, ys, colours) if x is not None and y[k] is not None]
+            if pts:
+                ax.scatter([p[0] for p in pts], [p[1] for p in pts], c=[p[2] for p in pts], s=6)
+            ax.axhline(limit, ls="--", color="k", lw=0.8)
+            ax.set_ylabel(label, fontsize=8)
+            ax.set_xlabel(name, fontsize=8)
+            if categories:
+                ax.set_xticks(range(len(categories)))
+                ax.set_xticklabels(categories, fontsize=7)
+            ax.grid(alpha=0.3)
+        fig.subplots_adjust(left=0.09, right=0.99, bottom=0.2, top=0.96, wspace=0.28)   # fixed: no layout pass
+        yield name.replace("plant.", "").replace(".", "-"), fig

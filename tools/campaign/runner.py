@@ -58,16 +58,20 @@ class WorkerProc:
     """One scenario's worker process (own session: Ctrl-C reaches only the campaign runner, which stops
     the workers with SIGTERM, each of which stops its run cleanly)."""
 
-    def __init__(self, sc: Scenario, out_root: Path):
+    def __init__(self, sc: Scenario, out_root: Path, server=None):
         self.sc = sc
         self.dir = scenario_dir(out_root, sc)
         self.dir.mkdir(parents=True, exist_ok=True)
         task = self.dir / "task.json"
         task.write_text(json.dumps({"scenario": sc.to_dict(), "out": str(out_root)}, default=str))
-        self.log = open(self.dir / "worker.log", "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "tools.campaign.worker", str(task)],
-                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True,
-                                     env=child_env({**os.environ, "PYTHONUNBUFFERED": "1"}))
+        self.log = None
+        if server is not None:                 # forked from the warm server: a fresh process without start-up
+            self.proc = server.start(str(task), str(self.dir / "worker.log"))
+        else:
+            self.log = open(self.dir / "worker.log", "w")
+            self.proc = subprocess.Popen([sys.executable, "-m", "tools.campaign.worker", str(task)],
+                                         stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True,
+                                         env=child_env({**os.environ, "PYTHONUNBUFFERED": "1"}))
         self.descendants: dict[int, float] = {}
         self._last_scan = 0.0
 
@@ -115,7 +119,8 @@ class WorkerProc:
                 pass
 
     def result(self, out_root: Path) -> dict:
-        self.log.close()
+        if self.log is not None:
+            self.log.close()
         kept = finished_result(out_root, self.sc)
         if kept is not None:
             return kept
@@ -138,10 +143,18 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
     running: list[WorkerProc] = []
     interrupted = False
     previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    server = None
     try:
+        if len(queue) > workers and os.environ.get("ABS_HIL_FORKSERVER", "1") != "0" and hasattr(os, "fork"):
+            from tools.campaign.forkserver import ForkServer
+
+            try:
+                server = ForkServer()
+            except (OSError, RuntimeError):    # no fork server: a fresh interpreter per scenario, as before
+                server = None
         while queue or running:
             while queue and len(running) < workers:
-                running.append(WorkerProc(queue.pop(0), out_root))
+                running.append(WorkerProc(queue.pop(0), out_root, server))
                 progress.update(running=len(running))
             for w in list(running):
                 w.scan()
@@ -169,6 +182,8 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if server is not None:
+            server.close()
     return interrupted
 
 
@@ -243,7 +258,7 @@ def remetric(out_root: Path, sc: Scenario, block: dict) -> dict:
     run_dir = scenario_dir(out_root, sc)
     summary = json.loads((run_dir / "summary.json").read_text())
     metrics = extract(run_dir, cache_dir=out_root / ".cache")
-    block = {**block, "metrics": metrics, "criteria": evaluate(sc, metrics)}
+    block = {**block, "metrics": metrics, "criteria": evaluate(sc, metrics, run_dir)}
     block["status"] = "pass" if all(c["passed"] for c in block["criteria"]) else "fail"
     summary["campaign"] = block
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2, default=str))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import functools
 import hashlib
 import itertools
 import json
@@ -20,7 +21,7 @@ from typing import Any, Mapping
 from tools.campaign import criteria as crit
 from tools.errors import UserError
 from tools.tomlio import load_toml
-from tools.scenario import ABS_VARIANTS, EMA_VARIANTS, SIGNALS
+from tools.scenario import ABS_VARIANTS, EMA_VARIANTS, RECORDS, SIGNALS
 
 MODES = ("run", "ema-bench")
 TIME_MODES = ("lockstep", "realtime")
@@ -53,32 +54,47 @@ FIELDS: dict[str, tuple[tuple, str]] = {
     "high": (NUM, "signal high value, kg > low"),
     "time_mode": ((str,), f"one of {', '.join(TIME_MODES)}"),
     "mil": ((bool,), "true: all nodes in one process (model in the loop); false: separate processes"),
+    "record": ((str,), "\"full\": bus.log, signals.csv, plant.csv, bus load; \"light\": the metrics (from every tick) "
+                       "and plant.csv every 10 ms (lockstep frames are reproducible: re-run with record = \"full\")"),
     "bus": ((str, dict), "\"private\" (an isolated default bus per scenario) or a table "
                          "{interface, channel, actuator_channel, bitrate, kwargs}"),
     "tick_timeout": (NUM, "lockstep: seconds to wait for replies before a missed deadline, > 0"),
     "plant": ((dict,), "plant parameter overrides (plant_sim keys, e.g. m = 700)"),
     "abs_calibration": ((dict,), "overrides of calibration/abs.toml (nested tables)"),
-    "abs_calibration_file": ((str,), "the ABS calibration file the overrides apply to, relative to the repository "
-                                     "(default calibration/abs.toml; calibration/abs-paper.toml: the paper's laws)"),
+    "abs_calibration_file": ((str,), "the ABS calibration file the overrides apply to: absolute, or a shipped one "
+                                     "by its path in the repository (default calibration/abs.toml; "
+                                     "calibration/abs-paper.toml: the paper's laws)"),
     "ema_calibration": ((dict,), "overrides of calibration/ema.toml (nested tables); base = \"paper\" starts "
                                  "from calibration/ema-paper.toml (the paper's gains) instead"),
     "criteria": ((list,), "a list of expressions over metrics, e.g. [\"max_slip_above_10ms < lambda_max\"]"),
     "seed": ((int,), "an integer seed (Monte-Carlo dispersions; the plant's noise when the runtime takes it)"),
     "seeds": ((list,), "a list of integer seeds: the scenario once per seed"),
+    "calibrate": ((list,), "calibration steps over XCP while the run goes: [[scenario.calibrate]] tables with "
+                           "at (simulated s), ecu (\"abs\" or \"ema\") and set (characteristics, e.g. "
+                           "{ \"blf.k1\" = 45.0 }); docs/xcp.md"),
     "faults": ((list,), "a list of fault tables (tools/faults.py, docs/failsafe.md), e.g. "
                         "[{ type = \"drop\", message = \"WHEEL_SPEED\", start = 1.0, end = 1.3 }]"),
+    "design": ((dict,), "the parameters a design sweep gave this scenario (set by [sweep.design]; the report's "
+                        "sensitivity plots)"),
+    "diag": ((list,), "a scripted tester's UDS requests, [[scenario.diag]] tables with at (s), ecu (abs, ema, all), "
+                      "request (hex) and expect (hex prefix, \"..\" any byte, or \"none\") (docs/diagnostics.md)"),
+    "fault_memory": ((dict,), "the DTCs each ECU's fault memory must hold at the end, exactly, e.g. "
+                              "{ abs = [\"U1140-87\"], ema = [] } (docs/diagnostics.md)"),
+    "nvm_from": ((str,), "a run folder whose nvm-abs.json / nvm-ema.json the ECUs start from (relative to the "
+                         "campaign file)"),
 }
 DEFAULTS: dict[str, Any] = {
     "mode": "run", "runway": "dry", "speed": 72.0, "duration": None, "max_duration": 120.0, "abs": "blf",
     "ema": "pftsmc-fuzzy", "pilot_kg": 150.0, "signal": "sine", "freq": 2.0, "low": 70.0, "high": 150.0,
-    "time_mode": "lockstep", "mil": False, "bus": "private", "tick_timeout": 2.0, "plant": {},
+    "time_mode": "lockstep", "mil": False, "record": "full", "bus": "private", "tick_timeout": 2.0, "plant": {},
     "abs_calibration": {}, "abs_calibration_file": None, "ema_calibration": {}, "criteria": [], "seed": 0,
     "description": "",
-    "faults": [], "pilot_profile": None,
+    "faults": [], "pilot_profile": None, "calibrate": [], "diag": [], "fault_memory": None, "nvm_from": None,
+    "design": {},
 }
 CAMPAIGN_KEYS = {"name": (str,), "description": (str,), "workers": (int,)}
 TOP_KEYS = ("campaign", "defaults", "scenario", "sweep")
-SWEEP_KEYS = ("id", "grid", "monte_carlo")
+SWEEP_KEYS = ("id", "grid", "monte_carlo", "design")
 MC_KEYS = ("n", "seed", "dispersions")
 
 
@@ -118,10 +134,19 @@ def slug(text: str) -> str:
 
 
 # ----------------------------------------------------------------------------- loading
-def load_campaign(path: str | Path) -> Campaign:
+def load_campaign(path: str | Path, note=None) -> Campaign:
+    """The campaign file at `path`; a relative path that names a shipped campaign ("campaigns/smoke.toml") and
+    is not there is the shipped one, said through `note(text)`."""
+    from tools.datafiles import listing, shipped
+
     p = Path(path)
+    if not p.exists() and shipped(p) is not None:
+        p = shipped(p)
+        if note is not None:
+            note(f"{path} is not in this folder: using the shipped campaign {p}")
     if not p.exists():
-        raise CampaignError(f"campaign file {p} does not exist: give the path of a .toml campaign file")
+        raise CampaignError(f"campaign file {p} does not exist: give the path of a .toml campaign file (shipped: "
+                            f"{listing('campaigns')})")
     try:
         data = load_toml(p, f"campaign file {p}")
     except UserError as exc:
@@ -196,6 +221,8 @@ def parse_campaign(data: Mapping, path: str = "<memory>", root: str = ".") -> Ca
         seen[sc.id] = sc.source
     for sc in scenarios:
         _check_fields(sc.values, sc.source, partial=False, root=root)
+        if sc.values.get("nvm_from"):
+            sc.values["nvm_from"] = str((Path(root) / sc.values["nvm_from"]).resolve())
     return Campaign(name=head.get("name", Path(path).stem), scenarios=scenarios, path=path,
                     description=head.get("description", ""), workers=head.get("workers"), root=root)
 
@@ -256,17 +283,21 @@ def _fmt(v: Any) -> str:
 
 def _expand_sweep(table: Mapping, base: dict, where: str, root: str) -> list[Scenario]:
     fields = {k: v for k, v in table.items() if k not in SWEEP_KEYS}
-    _check_keys(fields, set(FIELDS) - {"id"}, where + " (fields besides id, grid, monte_carlo)")
+    _check_keys(fields, set(FIELDS) - {"id", "design"}, where + " (fields besides id, grid, monte_carlo, design)")
     if "id" not in table or not isinstance(table["id"], str):
         raise CampaignError(f"{where}: field 'id' is missing; give the sweep an id = \"...\" (scenario ids are ID/...)")
     sid = table["id"]
     start = _merge(copy.deepcopy(base), fields)
     grid = table.get("grid", {})
     mc = table.get("monte_carlo")
+    design = table.get("design")
     if not isinstance(grid, Mapping):
         raise CampaignError(f"{where}: grid must be a table of field = [values], e.g. grid = {{ speed = [60, 72] }}")
-    if not grid and mc is None:
-        raise CampaignError(f"{where}: a sweep needs a grid table, a monte_carlo table, or both")
+    if not grid and mc is None and design is None:
+        raise CampaignError(f"{where}: a sweep needs a grid table, a monte_carlo table, a design table, or a grid "
+                            "with one of the other two")
+    if mc is not None and design is not None:
+        raise CampaignError(f"{where}: give either monte_carlo or design, not both")
     axes = []
     for key, vals in grid.items():
         if not isinstance(vals, list) or not vals:
@@ -277,18 +308,60 @@ def _expand_sweep(table: Mapping, base: dict, where: str, root: str) -> list[Sce
     draws: list[dict] = [{}]
     if mc is not None:
         draws = _mc_draws(mc, start, f"{where}: monte_carlo")
+    design_rows = _design_rows(design, start, f"{where}: design") if design is not None else None
     out = []
     for point in points:
-        for j, draw in enumerate(draws):
+        for j, draw in enumerate(draws if design_rows is None else design_rows):
             values = copy.deepcopy(start)
-            for key, v in {**point, **draw}.items():
+            for key, v in point.items():
                 _set_path(values, key, v, where)
             name = ",".join(f"{k}={_fmt(v)}" for k, v in point.items())
             if mc is not None:
+                for key, v in draw.items():
+                    _set_path(values, key, v, where)
                 name = f"{name},mc={j:03d}" if name else f"mc={j:03d}"
                 values["seed"] = draw.get("seed", values.get("seed", 0))
+            elif design_rows is not None:
+                from tools.campaign.design import apply
+
+                values["design"] = apply(draw, values, lambda v, k, x: _set_path(v, k, x, where), _braked_roll)
+                values["seed"] = design.get("seed", 0) * 100003 + j
+                name = f"{name},{j:03d}" if name else f"{j:03d}"
             out.extend(_with_seeds(Scenario(f"{sid}/{name}", values, f"{where} point '{sid}/{name}'"), root))
     return out
+
+
+def _design_rows(design: Any, start: dict, where: str) -> list:
+    """The points of a [sweep.design] table (tools/campaign/design.py), validated first."""
+    from tools.campaign import design as dz
+
+    try:
+        checked = dz.check(design, where, lambda key, value: _set_path(copy.deepcopy(start), key, value, where))
+        return dz.points(checked)
+    except dz.DesignError as exc:
+        raise CampaignError(str(exc)) from None
+
+
+def _braked_roll(values: Mapping) -> tuple[float, float]:
+    """(start, end) m of the ideal braked roll of a scenario: after the airborne coast (an initial speed above the
+    lift-off speed) to the ideal stop, on its first runway segment with its plant (plant_sim.ideal)."""
+    import dataclasses
+
+    from plant_sim.config import ConfigError, load_config
+    from plant_sim.ideal import ideal_stop
+
+    first = runway_spec(values["runway"]).split(",")[0]
+    try:
+        cfg = load_config(runway=first, overrides=values.get("plant") or {})
+    except ConfigError as exc:
+        raise CampaignError(f"design: plant overrides {values.get('plant')}: {exc}") from None
+    speed = float(values["speed"])
+    _t, end = ideal_stop(cfg, speed)
+    lift = cfg.liftoff_speed
+    start = ideal_stop(dataclasses.replace(cfg, v_stop=lift), speed)[1] if speed > lift else 0.0
+    if not math.isfinite(end):
+        raise CampaignError(f"design: the scenario with {values.get('plant')} from {speed:g} m/s never stops")
+    return start, end
 
 
 def _mc_draws(mc: Any, start: dict, where: str) -> list[dict]:
@@ -366,7 +439,7 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
     _check_keys(values, FIELDS, where)
     for key, value in values.items():
         types, desc = FIELDS[key]
-        if value is None and key in ("duration", "pilot_profile", "abs_calibration_file"):
+        if value is None and key in ("duration", "pilot_profile", "abs_calibration_file", "fault_memory", "nvm_from"):
             continue
         if isinstance(value, bool) and bool not in types:
             raise _type_error(where, key, value)
@@ -378,7 +451,8 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
     def bad(key: str, why: str) -> CampaignError:
         return CampaignError(f"{where}: field '{key}' = {values[key]!r} {why}")
 
-    choices = {"mode": MODES, "abs": ABS_VARIANTS, "ema": EMA_VARIANTS, "signal": SIGNALS, "time_mode": TIME_MODES}
+    choices = {"mode": MODES, "abs": ABS_VARIANTS, "ema": EMA_VARIANTS, "signal": SIGNALS, "time_mode": TIME_MODES,
+               "record": RECORDS}
     for key, allowed in choices.items():
         if key in values and values[key] not in allowed:
             close = difflib.get_close_matches(str(values[key]), allowed, n=1)
@@ -423,6 +497,8 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
                 raise bad(key, "must be a non-empty list of integers")
     if "faults" in values:
         _check_faults(values["faults"], where)
+    if values.get("diag") or values.get("fault_memory") or values.get("nvm_from"):
+        _check_diag(values, where, root)
     if "criteria" in values:
         known = metric_names()
         for i, expr in enumerate(values["criteria"]):
@@ -445,6 +521,7 @@ def _check_fields(values: Mapping, where: str, partial: bool, root: str) -> None
                             "separate processes: set mil = false")
     _check_plant(v["plant"], v["runway"], where)
     _check_calibrations(v, where)
+    _check_calibrate(v, where)
 
 
 def _check_faults(faults: list, where: str) -> None:
@@ -456,6 +533,25 @@ def _check_faults(faults: list, where: str) -> None:
         raise
     except UserError as exc:
         raise CampaignError(str(exc)) from None
+
+
+def _check_diag(values: Mapping, where: str, root: str) -> None:
+    """The scripted tester's steps, the expected fault memory and the NVM seed (tools/diag)."""
+    from tools.diag.checks import check_fault_memory
+    from tools.diag.nvm import load_folder
+    from tools.diag.tester import parse_steps
+
+    try:
+        if values.get("diag"):
+            parse_steps(values["diag"], f"{where}: field 'diag'")
+        if values.get("fault_memory") is not None:
+            check_fault_memory(values["fault_memory"], f"{where}: field 'fault_memory'")
+        if values.get("nvm_from"):
+            load_folder(Path(root) / values["nvm_from"])
+    except CampaignError:
+        raise
+    except UserError as exc:
+        raise CampaignError(f"{where}: {exc}" if not str(exc).startswith(where) else str(exc)) from None
 
 
 def _check_runway(value: Any, where: str) -> None:
@@ -501,48 +597,110 @@ def _check_calibrations(values: Mapping, where: str) -> None:
     except ImportError:  # firmware not in this checkout stage: the nodes check at start
         return
     try:
-        if values["mode"] == "run":
-            make_abs(abs_calibration(values))
-        make_ema(ema_calibration(values))
+        for make, cal in ((make_abs, abs_calibration(values)) if values["mode"] == "run" else (None, None),
+                          (make_ema, ema_calibration(values))):
+            key = json.dumps(cal, sort_keys=True, default=str) if make is not None else None
+            if key is not None and key not in _CHECKED:         # 500 design points share one or two calibrations
+                make(cal)
+                _CHECKED.add(key)
     except CalibrationError as exc:
         raise CampaignError(f"{where}: calibration: {exc}") from None
     except CampaignError as exc:
         raise CampaignError(f"{where}: {exc}") from None
 
 
+def _check_calibrate(values: Mapping, where: str) -> None:
+    """Calibration steps: each at a time of the run, for an ECU of it, setting writable characteristics of that ECU
+    to values its validation takes (each step on top of the ones before)."""
+    from firmware.calibration import CalibrationError
+    from firmware.ecu.symbols import symbol_table
+    from tools.nodes.xcp_master import flat
+    from tools.nodes.xcp_slave import firmware_make, with_key, within
+
+    steps = values.get("calibrate") or []
+    ecus = ("abs", "ema") if values["mode"] == "run" else ("ema",)
+    cals = {"abs": abs_calibration(values) if values["mode"] == "run" else None, "ema": ema_calibration(values)}
+    tables: dict = {}
+    for i, step in enumerate(steps):
+        at = f"{where}: calibrate[{i}]"
+        if not isinstance(step, Mapping):
+            raise CampaignError(f"{at}: give a table {{ at = 12.0, ecu = \"abs\", set = {{ \"blf.k1\" = 45.0 }} }}")
+        _check_keys(step, ("at", "ecu", "set"), at)
+        t, ecu, changes = step.get("at"), step.get("ecu"), step.get("set")
+        if not isinstance(t, NUM) or isinstance(t, bool) or not math.isfinite(t) or t < 0 \
+                or (values["duration"] is not None and t >= values["duration"]):
+            raise CampaignError(f"{at}: at = {t!r}: give the simulated time in s, >= 0"
+                                + (f" and below the duration {values['duration']:g} s" if values["duration"] else ""))
+        if ecu not in ecus:
+            raise CampaignError(f"{at}: ecu = {ecu!r}: use one of {', '.join(map(repr, ecus))}")
+        if not isinstance(changes, Mapping) or not changes:
+            raise CampaignError(f"{at}: set: give a table of characteristics, e.g. {{ \"blf.k1\" = 45.0 }}")
+        table = tables.get(ecu) or tables.setdefault(ecu, symbol_table(ecu, cals[ecu], firmware_make(ecu)))
+        for name, value in flat(dict(changes)).items():
+            c = table.calibration.get(name)
+            if c is None:
+                raise CampaignError(f"{at}: set: {ecu.upper()} has no characteristic '{name}'; "
+                                    f"{_suggest(name, table.calibration)}")
+            if c.read_only:
+                raise CampaignError(f"{at}: set: {name} is fixed while the node runs (read-only)")
+            if isinstance(value, bool) != (c.kind == "flag") or not isinstance(value, NUM) \
+                    or (c.kind == "integer" and not isinstance(value, int)):
+                kind = {"flag": "true or false", "integer": "an integer", "num": "a number"}[c.kind]
+                raise CampaignError(f"{at}: set: {name} = {value!r}: give {kind}")
+            if not within(c, float(value) if c.kind == "num" else value):
+                raise CampaignError(f"{at}: set: {name} = {value!r} is outside its limits [{c.lo:g}, {c.hi:g}]")
+            cals[ecu] = with_key(cals[ecu], name, value)
+        try:
+            firmware_make(ecu)(cals[ecu])
+        except CalibrationError as exc:
+            raise CampaignError(f"{at}: set: {exc}") from None
+
+
+_CHECKED: set[str] = set()          # calibrations built once already (in this process)
+
+
 # ----------------------------------------------------------------------------- calibrations of a scenario
 def _base_calibration(node: str, file: str | None = None) -> dict:
-    from tools.nodes.build import CALIBRATION_DIR
+    from tools.datafiles import data_file, listing, shipped
 
     if file is not None:
-        path = Path(file) if Path(file).is_absolute() else CALIBRATION_DIR.parent / file
-        if not path.is_file():
-            raise CampaignError(f"field 'abs_calibration_file' = {file!r}: no such file (paths are relative to the "
-                                f"repository, e.g. \"calibration/abs-paper.toml\")")
+        path = Path(file) if Path(file).is_absolute() else shipped(file)
+        if path is None or not path.is_file():
+            raise CampaignError(f"field 'abs_calibration_file' = {file!r}: no such file (an absolute path, or a shipped "
+                                f"calibration by its path in the repository: {listing('calibration')})")
         try:
             return load_toml(path, f"field 'abs_calibration_file' = {file!r}")
         except UserError as exc:
             raise CampaignError(str(exc)) from None
-    path = CALIBRATION_DIR / f"{node}.toml"
-    return load_toml(path) if path.exists() else {}
+    path = data_file(f"calibration/{node}.toml")
+    return copy.deepcopy(_parsed(str(path))) if path.exists() else {}
+
+
+@functools.lru_cache(maxsize=8)
+def _parsed(path: str) -> dict:
+    """A calibration file as parsed once per process (callers get a deep copy)."""
+    return load_toml(Path(path))
 
 
 def abs_calibration(values: Mapping) -> dict:
-    """calibration/abs.toml (or abs_calibration_file) with the scenario's controller, runway and overrides. A preset the calibration
-    has no table for gets one from the plant's curve: lambda_ref = its peak, lambda_max = 1.25 lambda_ref
+    """calibration/abs.toml (or abs_calibration_file) with the scenario's controller, runway and overrides (a runway of
+    several surfaces: "auto" unless the overrides name one). A preset the calibration has no table for gets one from the
+    plant's curve: lambda_ref = its peak, lambda_max = 1.25 lambda_ref
     (the paper's ratios are 0.2/0.161 = 1.24 dry and 0.07/0.054 = 1.30 icy)."""
     from plant_sim.config import make_runway
 
     cal = _base_calibration("abs", values.get("abs_calibration_file"))
-    first = make_runway(runway_spec(values["runway"])).segments[0]
+    segments = make_runway(runway_spec(values["runway"])).segments
+    first = segments[0]
     cal["variant"] = values["abs"]
-    cal["runway"] = first.preset
+    cal["runway"] = first.preset if len(segments) == 1 else "auto"      # several surfaces: as abs-hil run (build.abs_runway)
     cal.setdefault("runways", {})
-    if first.preset not in cal["runways"]:
+    cal = _deep_merge(cal, values.get("abs_calibration", {}))
+    if cal.get("runway") == first.preset and first.preset not in cal["runways"]:     # told the surface: its table
         cal["runways"][first.preset] = {"c1": first.c1, "c2": first.c2, "c3": first.c3,
                                         "lambda_ref": round(first.lambda_star, 4),
                                         "lambda_max": round(1.25 * first.lambda_star, 4)}
-    return _deep_merge(cal, values.get("abs_calibration", {}))
+    return cal
 
 
 EMA_CALIBRATIONS = {"default": "ema", "paper": "ema-paper"}     # ema_calibration.base -> calibration/<file>.toml

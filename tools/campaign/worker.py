@@ -58,8 +58,16 @@ def build_run_config(sc: Scenario, run_dir: Path) -> tuple[RunConfig, bool]:
         pilot_demand_kg=float(v["pilot_kg"]), pilot_profile=v.get("pilot_profile"), plant_config=str(plant_path) if plant_path else None,
         abs_calibration=str(abs_path) if abs_path else None, ema_calibration=str(ema_path),
         signal=v["signal"], freq=float(v["freq"]), low=float(v["low"]), high=float(v["high"]),
-        tick_timeout_s=float(v["tick_timeout"]), seed=int(v.get("seed", 0)),
-        faults=[dict(f) for f in v.get("faults", [])])      # validated (normalised) by cfg.validate()
+        tick_timeout_s=float(v["tick_timeout"]), seed=int(v.get("seed", 0)), record=v.get("record", "full"),
+        recorder="inprocess" if v["mil"] else "auto",       # a MIL scenario in one process: the workers fill the cores
+        faults=[dict(f) for f in v.get("faults", [])],      # validated (normalised) by cfg.validate()
+        calibrate=[dict(c) for c in v.get("calibrate", [])])
+    if v.get("diag") or v.get("nvm_from"):
+        from tools.diag.nvm import load_folder
+        from tools.diag.tester import parse_steps
+
+        cfg.diag = parse_steps(v.get("diag") or [])
+        cfg.nvm_seed = load_folder(v["nvm_from"]) if v.get("nvm_from") else None
     if v["mode"] == "run":
         cfg.abs_runway = abs_calibration(v)["runway"]
     start_server = False
@@ -83,10 +91,11 @@ def build_run_config(sc: Scenario, run_dir: Path) -> tuple[RunConfig, bool]:
     return cfg, start_server
 
 
-def evaluate(sc: Scenario, metrics: dict) -> list[dict]:
+def evaluate(sc: Scenario, metrics: dict, run_dir: Path | None = None) -> list[dict]:
     """Every criterion of the scenario. On a segmented runway a criterion that uses a per-segment name (slip
     metrics, lambda_max, lambda_star, mu_star: tools/campaign/metrics.py PER_SEGMENT) is evaluated on each
-    segment the aircraft reached, with that segment's values, and holds when it holds on all of them."""
+    segment the aircraft reached, with that segment's values, and holds when it holds on all of them. With the
+    run folder, also the scenario's checks of the fault memory and of its scripted tester (tools/diag/checks.py)."""
     from tools.campaign.metrics import PER_SEGMENT
 
     results = []
@@ -95,7 +104,7 @@ def evaluate(sc: Scenario, metrics: dict) -> list[dict]:
         used = crit.names(expr)
         envs = ([(f"{s['preset']} from {s['x_start_m']:g} m", {**metrics, **{k: s.get(k) for k in PER_SEGMENT}})
                  for s in segments] if segments and used & set(PER_SEGMENT) else [("", metrics)])
-        ok, details = True, []
+        ok, details, margins = True, [], []
         for label, env in envs:
             try:
                 passed = crit.evaluate(expr, env)
@@ -104,7 +113,15 @@ def evaluate(sc: Scenario, metrics: dict) -> list[dict]:
                 passed, detail = False, f"{exc.name} has no value in this run"
             ok = ok and passed
             details.append(f"{label}: {detail}" if label else detail)
-        results.append({"expr": expr, "passed": ok, "detail": "; ".join(details)})
+            margins.append(crit.margin(expr, env))
+        known = [m for m in margins if m[0] is not None]
+        worst = min(known, key=lambda m: m[0]) if known and len(known) == len(margins) else (None, None)
+        results.append({"expr": expr, "passed": ok, "detail": "; ".join(details), "margin": worst[0],
+                        "relative_margin": worst[1]})
+    if run_dir is not None:
+        from tools.diag.checks import diag_results
+
+        results.extend(diag_results(run_dir, sc.values))
     return results
 
 
@@ -149,7 +166,7 @@ def execute(sc: Scenario, out_root: str | Path) -> dict:
         metrics = {}
         summary["failure"] = summary.get("failure") or f"metrics: {type(exc).__name__}: {exc}"
     block["metrics"] = metrics
-    block["criteria"] = evaluate(sc, metrics)
+    block["criteria"] = evaluate(sc, metrics, run_dir)
     block["failure"] = summary.get("failure")
     if block["failure"]:
         block["status"] = "error"

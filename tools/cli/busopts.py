@@ -30,7 +30,8 @@ def add_bus_args(parser) -> None:
 def add_run_args(parser) -> None:
     parser.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}, replaced by every run)")
     parser.add_argument("--overwrite", action="store_true",
-                        help="--out may hold an earlier run: empty it first (otherwise that is an error)")
+                        help="--out may hold earlier work: empty it once every check has passed (otherwise that is an "
+                             "error)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--realtime", action="store_true", help="follow the monotonic clock instead of lockstep")
     parser.add_argument("--strict-realtime", action="store_true",
@@ -39,10 +40,43 @@ def add_run_args(parser) -> None:
     parser.add_argument("--mil", action="store_true",
                         help="all nodes in one process (model in the loop), frames on an in-process router "
                              "(with -i virtual: on python-can's virtual interface)")
-    parser.add_argument("--log-name", default="bus.log", help="bus log file name: .log (candump -L), .asc or .blf")
+    parser.add_argument("--log-name", default="bus.log",
+                        help="bus log file name in --out: .log (candump -L), .asc or .blf")
     parser.add_argument("--tick-timeout", type=float, default=2.0,
                         help="lockstep: seconds to wait for the nodes' answers before a missed deadline")
     add_bus_args(parser)
+
+
+def add_bus_socket_arg(parser) -> None:
+    parser.add_argument("--bus-socket", metavar="PATH",
+                        help="host the run's own default bus at this Unix socket path, so that python-can tools "
+                             "can join it (`python -m can.logger -i abs_hil_local -c brake --bus-kwargs "
+                             "socket=PATH`); default: a private path")
+
+
+def check_socket_path(path: Path) -> None:
+    """A Unix socket path a bus may listen on: in an existing folder, short enough, and not in use. A stale socket
+    (its server gone) is removed; anything else at the path is the user's to move."""
+    import socket
+    import stat
+
+    if len(os.fsencode(str(path))) > 107:
+        raise UserError(f"bus socket path {path} is too long for a Unix socket (at most 107 bytes): pick a shorter one")
+    if path.is_symlink() or path.exists():
+        if path.is_symlink() or not stat.S_ISSOCK(path.lstat().st_mode):
+            raise UserError(f"{path} exists and is not a socket: pick another path (only a stale bus socket is "
+                            "removed)")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(str(path))
+        except OSError:
+            os.unlink(path)          # a stale socket left by a dead server
+        else:
+            raise UserError(f"bus socket {path} is in use by a running bus: pick another path or stop it")
+        finally:
+            probe.close()
+    if not path.parent.is_dir():
+        raise UserError(f"folder {path.parent} does not exist: pick a socket path in an existing folder")
 
 
 def out_folder(args) -> str:
@@ -78,6 +112,13 @@ def resolve_buses(args) -> tuple[dict, bool]:
     python-can tools: `-i abs_hil_local -c actuator --bus-kwargs socket=PATH`); on other interfaces -c names the
     brake bus and the actuator bus is --actuator-channel, by default the next channel number (vcan0 -> vcan1)."""
     kwargs = parse_kwargs(args.bus_kwargs)
+    if getattr(args, "bus_socket", None):
+        if getattr(args, "mil", False):
+            raise UserError("--bus-socket hosts the run's own bus for other processes: a --mil run has none (all "
+                            "its nodes are in one process); leave out one of them")
+        if args.interface is not None or "socket" in kwargs:
+            raise UserError("--bus-socket hosts the run's own default bus: leave out -i/--interface and "
+                            "--bus-kwargs socket=, or leave out --bus-socket to use that bus")
     if getattr(args, "mil", False):
         if args.interface not in (None, "virtual"):
             raise UserError("--mil runs every node in one process on an in-process bus: leave out -i "
@@ -103,6 +144,8 @@ def resolve_buses(args) -> tuple[dict, bool]:
             raise UserError("the run's own default bus names its channels brake and actuator: leave out -c and "
                             "--actuator-channel, or start `abs-hil bus-server PATH` and add -i abs_hil_local "
                             "--bus-kwargs socket=PATH to use other channel names")
+        if getattr(args, "bus_socket", None):
+            check_socket_path(Path(args.bus_socket))
         return local_buses(""), True
     if interface == "virtual":
         raise UserError("python-can's virtual interface connects buses inside one process only: use --mil, "
@@ -127,19 +170,26 @@ def resolve_buses(args) -> tuple[dict, bool]:
     return buses, False
 
 
-def execute(cfg: RunConfig, args) -> int:
+def check(cfg: RunConfig, args) -> tuple[bool, bool]:
+    """The checks of a run's command line before anything is written: its buses, its configuration, its --out
+    (tools/outdir.py; the default folder is replaced every time). Returns (start a bus server, empty --out)."""
     if getattr(args, "strict_realtime", False) and not cfg.realtime:
         raise UserError("--strict-realtime checks a real-time run's deadlines: add --realtime")
     cfg.buses, start_server = resolve_buses(args)
     cfg.validate()
-    from tools.launcher import claim_out
+    from tools.outdir import check_out
 
-    claim_out(Path(cfg.out), getattr(args, "overwrite", False) or getattr(args, "out", None) is None)
+    return start_server, check_out(Path(cfg.out), args.overwrite or args.out is None)
+
+
+def execute(cfg: RunConfig, args, checked: tuple[bool, bool] | None = None) -> int:
+    """Run `cfg` from the command line (`checked`: what check() returned, if it ran already), print its line."""
+    start_server, empty_out = checked or check(cfg, args)
     from tools.runs import run
 
     bar = run_progress(cfg, getattr(args, "quiet", False))
     try:
-        summary = run(cfg, start_server, progress=bar)
+        summary = run(cfg, start_server, progress=bar, empty_out=empty_out)
     finally:
         if bar is not None:
             bar.close()
@@ -187,7 +237,9 @@ def _slip(value) -> str:
 def print_summary(summary: dict, cfg: RunConfig) -> None:
     if summary.get("failure"):
         print(f"run failed: {summary['failure']}", file=sys.stderr)
-    parts = [f"{summary['process_mode']} {summary['time_mode']} on {summary['transport']}",
+    interrupted = f"interrupted at {summary['sim_time_s'] or 0} s simulated, not a finished run"
+    parts = [interrupted if summary.get("interrupted") else "",
+             f"{summary['process_mode']} {summary['time_mode']} on {summary['transport']}",
              f"sim {summary['sim_time_s']} s in {summary['wall_time_s']} s wall"]
     if cfg.mode == "run" and summary.get("stop_time_s") is not None:
         parts.append(f"stopped at {summary['stop_time_s']:.3f} s after {summary['stop_distance_m']:.2f} m")
@@ -197,6 +249,11 @@ def print_summary(summary: dict, cfg: RunConfig) -> None:
     if summary.get("ideal_stop_distance_m"):
         parts.append(f"ideal stop {summary['ideal_stop_distance_m']:.2f} m")
     parts.append(f"deadline misses {summary['deadline_misses']}, frames rejected {summary['frames_rejected']}")
+    if summary.get("abs_runway"):
+        parts.append(summary["abs_runway"])
+    from tools.hoststall import line
+
+    parts.append(line(summary))
     print("; ".join(p for p in parts if p))
     written = [n for n in (cfg.log_name, "plant.csv", "signals.csv", "summary.json") if (Path(cfg.out) / n).exists()]
     print(f"outputs in {cfg.out}/: {', '.join(written) if written else 'none'}")

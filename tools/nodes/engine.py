@@ -160,10 +160,22 @@ def receive_until(link, deadline: float, handle_many, keep_waiting=lambda: True)
             handle_many(frames)
 
 
+REJOIN_TIMEOUT_S = 60.0     # how long a lockstep plant holds time for a restarted node's new process
+
+
 def run_plant_lockstep(plant, link, timeout_s: float, should_exit=lambda: False) -> None:
     tick = 0
+    restarts = plant.restart_ticks if hasattr(link, "await_rejoin") else {}
+    left: dict[str, set] = {}
     with quiet_gc():
         while not should_exit():
+            if restarts and tick in restarts:
+                # a restart fault: the node leaves at its first tick and must be back for the end of its boot
+                for role, leaving in restarts[tick]:
+                    if leaving:
+                        left[role] = link.node_pids(role)
+                    else:
+                        link.await_rejoin(role, left.pop(role, set()), REJOIN_TIMEOUT_S, should_exit)
             link.send(plant.begin_tick(tick))
             plant.record_pending()                  # tick k-1's outputs, while the controllers compute tick k
             deadline = time.monotonic() + timeout_s
@@ -254,6 +266,12 @@ class JitterStats:
             return round(1000.0 * data[min(len(data) - 1, int(p * (len(data) - 1)))], 4)
 
         return {"p50_ms": pct(0.5), "p99_ms": pct(0.99), "max_ms": round(1000.0 * data[-1], 4)}
+
+    def stalls(self) -> list[dict]:
+        """The ticks the host held back by more than a few ms (tools/hoststall.py)."""
+        from tools.hoststall import plant_stalls
+
+        return plant_stalls(self.lateness, BASE_PERIOD_MS / 1000.0)
 
 
 def run_plant_realtime(plant, link, should_exit=lambda: False, stats: dict | None = None) -> JitterStats:

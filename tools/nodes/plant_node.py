@@ -21,6 +21,28 @@ from tools.frames import BASE_PERIOD_MS, TICK_MESSAGES, BusDatabase, Frame, RxVa
 Outgoing = tuple[str, int, bytes]
 DT = BASE_PERIOD_MS / 1000.0
 LOST_AFTER_MISSES = 3          # consecutive missed deadlines after which the plant stops waiting for a node
+RELEASE_V_MIN = 4.0            # the released-brake bound of a friction jump: wheels spun back under the new bound, or
+RELEASE_T_MAX = 10.0           # the aircraft below this speed (the ABS's cut-out), or this long (s)
+
+
+def release_bound(plant, lam_max: float, v_min: float = RELEASE_V_MIN) -> float:
+    """The time a wheel needs, from now, to be back under the slip bound `lam_max` with its brake released as fast
+    as the actuator can (a copy of the plant: the motor driven backwards at the drive's current limit until the
+    pads are off, then the drive disabled; EMA bypassed: pressure 0 at once). The physical bound of any anti-skid's
+    recovery after a jump to a lower-friction surface (docs/campaigns.md, recovery_allowed_s)."""
+    import copy
+
+    twin = copy.deepcopy(plant)
+    t0 = twin.t
+    while max(twin.slip) >= lam_max and twin.v_x > v_min and twin.t - t0 < RELEASE_T_MAX:
+        if twin._mode_direct:
+            twin.set_brake_pressure(0.0)
+        elif twin.p_brake_kg > 0.0:
+            twin.set_motor_current_cmd(-twin.cfg.I_max, enable=True)
+        else:
+            twin.set_motor_current_cmd(0.0, enable=False)
+        twin.step(DT)
+    return round(twin.t - t0, 4)
 
 
 def _frame_id(frame: Frame) -> int:
@@ -32,7 +54,7 @@ class PlantNode:
                  recorder=None, ema_only: bool = False, stop_at_standstill: bool = True,
                  duration: float | None = None, max_duration: float = 120.0, faults: list | None = None,
                  seed: int = 0, secoc_keys: dict | None = None, linger_s: float = 0.0,
-                 actuator: str = "ema") -> None:
+                 actuator: str = "ema", scripted: list | None = None) -> None:
         from tools.faults import FaultInjector, SensorFaults, tick_of
 
         self.db = db
@@ -79,7 +101,29 @@ class PlantNode:
         # restarted nodes booting: (node, first tick, end tick) not waited for (tools/faults.py RESTART_BOOT_MS)
         self._booting = [(f["node"], tick_of(f["start"]), tick_of(f["start"] + f.get("boot_ms", 0.0) / 1000.0))
                          for f in self.faults if f["type"] == "restart"]
+        # ... for the lockstep loop: at the first tick the node's process leaves, for the last it must have joined
+        # again (tools/nodes/engine.py); its first frames then restart the alive counters (`_resync`)
+        self.restart_ticks: dict[int, list] = {}
+        for node, first, end in self._booting:
+            self.restart_ticks.setdefault(first, []).append((node, True))
+            self.restart_ticks.setdefault(end, []).append((node, False))
         self.u_supply_nominal = getattr(getattr(plant, "cfg", None), "U_supply", None)
+        # scripted bus clients driven by the plant's clock (a campaign's tester, calibration steps): ScriptedClient
+        self.scripted = list(scripted or [])
+        # what the plant looks at besides the replies it waits for, by id: the scripted clients' replies, and the
+        # ECUs' answers to a tester's ECUReset (the ECU reboots: not waited for while it boots, then its alive
+        # counters start again, which the plant follows: tools/diag/reset.py)
+        from tools.diag.reset import reset_watch
+
+        self._resets = reset_watch(db, senders)
+        self._watch: dict[int, list] = {fid: [self._reset_announced] for fid in self._resets}
+        for client in self.scripted:
+            for fid in client.rx_ids:
+                self._watch.setdefault(fid, []).append(client.on_frame)
+        self._resync: set[int] = set()             # expected ids whose counter is taken afresh (a reset node)
+        self._resync_at: dict[int, list] = {}        # restart faults: the tick each node's process leaves
+        for node, first, _end in self._booting:
+            self._resync_at.setdefault(first, []).append(node)
         self.linger_s = linger_s
         self.recorder = recorder
         self._pending: list = []
@@ -104,6 +148,10 @@ class PlantNode:
         self._pcmd_entry = self.validator.by_name.get("PRESSURE_CMD")
         self._current_scale = self.motor_cmd.scales["CurrentCmd"]
         self.last_truth: tuple | None = None
+        runway = getattr(getattr(plant, "cfg", None), "runway", None)
+        self._segments = list(runway.segments) if runway is not None else []
+        self._segment = 0
+        self.release_bounds: dict[int, float] = {}      # runway segment -> released-brake bound at its entry, s
         self._values = {"WHEEL_SPEED": {}, "AIRCRAFT_SPEED": {}, "PILOT_BRAKE": {}, "MOTOR_FB": {}}
         self._ws_values, self._ac_values, self._pb_values, self._fb_values = (
             self._values[n] for n in ("WHEEL_SPEED", "AIRCRAFT_SPEED", "PILOT_BRAKE", "MOTOR_FB"))
@@ -136,6 +184,9 @@ class PlantNode:
 
     def begin_tick(self, tick: int) -> list[Outgoing]:
         """The frames of tick k: the sensor frames due, then the tick frames."""
+        if self._resync_at and tick in self._resync_at:
+            for node in self._resync_at[tick]:
+                self._follow_restart(node)
         stop = self.should_stop()
         self.stop_sent = stop
         values = self.sensor_values(tick)
@@ -162,6 +213,10 @@ class PlantNode:
             out = self.injector.apply(tick, out)
             if stop:
                 out.extend(self.injector.flush())
+        for client in self.scripted:
+            sent = client.frames_at(tick)
+            if sent:
+                out.extend(sent)
         tick_data = (tick & 0xFFFFFFFF).to_bytes(4, "little") + bytes([1 if stop else 0])
         for codec in self.tick_tx:
             out.append((codec.bus, codec.frame_id, tick_data))
@@ -176,6 +231,9 @@ class PlantNode:
         self.replies.append(frame)
         accepted = self.validator.accept(frame, self.ticks)
         fid = frame[0]
+        if fid in self._watch and not frame[5]:        # (rarely: `in`, not a .get call, on every frame)
+            for watch in self._watch[fid]:
+                watch(frame, self.ticks)
         expected = self.expected_counter.get(fid)
         if expected is not None and not frame[5]:
             # A node's answer for this tick: intact (DLC, CRC) and carrying the counter value due now,
@@ -183,9 +241,27 @@ class PlantNode:
             # checks, e.g. a counter jump after a dropped frame, still answers the tick.)
             data = frame[1]
             codec = self.db.by_id[fid]
+            if self._resync and fid in self._resync and len(data) == frame[2] == codec.length \
+                    and codec.crc_ok(data):
+                self._resync.discard(fid)           # the first frame of a node that has rebooted
+                expected = self.expected_counter[fid] = data[1] & 0xF
             if (accepted is not None or (len(data) == frame[2] == codec.length and codec.crc_ok(data))) \
                     and (data[1] & 0xF) == expected:
                 self.arrived.add(fid)
+
+    def _reset_announced(self, frame: Frame, tick: int) -> None:
+        from tools.diag.reset import is_reset_answer
+        from tools.faults import RESTART_BOOT_MS, tick_of
+
+        if not is_reset_answer(frame):
+            return
+        node = self._resets[frame[0]]
+        self._booting.append((node, tick + 1, tick + 1 + tick_of(RESTART_BOOT_MS / 1000.0)))
+        self._follow_restart(node)
+
+    def _follow_restart(self, node: str) -> None:
+        """The node's next frames are its first after a restart: their alive counters start again."""
+        self._resync.update(fid for fid, _name, sender in (e for due in self._due for e in due) if sender == node)
 
     def on_frames(self, frames: list[Frame]) -> None:
         on_frame = self.on_frame
@@ -290,6 +366,11 @@ class PlantNode:
             self.plant.set_motor_current_cmd(0.0, enable=False)
 
     def record_truth(self, tick: int) -> None:
+        segs = self._segments
+        if len(segs) > 1 and self._segment + 1 < len(segs) and self.plant.x >= segs[self._segment + 1].x_start:
+            while self._segment + 1 < len(segs) and self.plant.x >= segs[self._segment + 1].x_start:
+                self._segment += 1
+            self.release_bounds[self._segment] = release_bound(self.plant, segs[self._segment].lambda_max)
         row = self.last_truth = self.plant.truth_row()
         if self.stop_time_s is None and self.plant.stopped:
             self.stop_time_s = row[0]
@@ -298,6 +379,8 @@ class PlantNode:
             self.recorder.truth(tick, row)
 
     def close(self) -> None:
+        for client in self.scripted:
+            client.close()
         if self.recorder is not None:
             self.record_pending()
             self.recorder.close()
@@ -324,7 +407,32 @@ class PlantNode:
             "faults": {**(self.injector.stats() if self.injector else {}),
                        "sensor_first_tick": self.sensor_faults.stats()["first_tick"]},
         }
-        for key in ("metrics", "bus_load", "monitor_rejected", "monitor_rejected_by_reason"):
+        for key in ("metrics", "bus_load", "monitor_rejected", "monitor_rejected_by_reason", "host_watch"):
             if key in rec:
                 out[key] = rec[key]
+        for k, seg in enumerate((out.get("metrics") or {}).get("segments") or []):
+            seg["release_bound_s"] = self.release_bounds.get(k, 0.0 if k == 0 else None)
+        for client in self.scripted:
+            out.update(client.stats())
         return out
+
+
+class ScriptedClient:
+    """A bus client driven by the plant's clock, in the plant's process (so that it is in lockstep with time and
+    a run with it is as repeatable as one without): a campaign's scripted tester or calibration master. At tick
+    k, `frames_at(k)` are sent with the plant's frames, before the tick frames (the ECUs take them in tick k);
+    the replies of its `rx_ids` reach `on_frame`. Its results go into the plant's stats (`stats`)."""
+
+    rx_ids: frozenset[int] = frozenset()
+
+    def frames_at(self, tick: int) -> list[Outgoing]:
+        return []
+
+    def on_frame(self, frame: Frame, tick: int) -> None:
+        """A reply of `rx_ids` (it answers tick `tick`)."""
+
+    def stats(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        """The run is over (write what it recorded)."""

@@ -21,6 +21,7 @@ from tools.scenario import RunConfig
 
 
 JOIN_TIMEOUT_S = 60.0     # a hosting plant waits this long for the run's other nodes to join its bus
+HAND_JOIN_S = 10.0        # a plant started by hand against a bus server waits this long for its controllers
 HOST_LINGER_S = 2.0       # ... and at the end this long for them to hang up
 STOP_LINGER_S = 0.5       # ... or, stopped by a signal (the others get one too), this long
 
@@ -52,17 +53,22 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             buses = db.buses_of("PLANT") + [b for b in db.buses_of("MOTOR_DRIVE") if b not in db.buses_of("PLANT")]
             if cfg.bus_host:
                 # listening before anything else, so that the others connect now; the folder is the launcher's
-                link = HostLink(cfg.bus_host, buses, remove_dir=True)
+                link = HostLink(cfg.bus_host, buses, remove_dir=cfg.bus_host_remove_dir)
             else:
-                link = open_link({b: cfg.bus_spec(b) for b in buses})
+                link = open_link({b: cfg.bus_spec(b) for b in buses}, node=role, roster=True)
             node = build.make_plant_node(cfg, db, link.log_channels)
             announce()
             if cfg.bus_host:
-                link.wait_for_clients(cfg.bus_host_clients, JOIN_TIMEOUT_S, should_exit)
+                link.wait_for_nodes(expected_nodes(cfg.bus_host_nodes), JOIN_TIMEOUT_S, should_exit)
+            elif hasattr(link, "wait_for_nodes"):
+                # started by hand (README): the controllers started a moment before may still be importing; the
+                # ones that do not come in time are reported lost as before
+                link.wait_for_nodes(expected_nodes(list(cfg.controller_roles)), HAND_JOIN_S, should_exit)
             loop_started = time.monotonic()
             if cfg.realtime:
                 jitter = engine.run_plant_realtime(node, link, should_exit, stats)
                 stats["jitter"] = jitter.summary()
+                stats["host_stalls"] = jitter.stalls()
                 if os.environ.get("ABS_HIL_JITTER_DUMP"):
                     jitter.dump(os.environ["ABS_HIL_JITTER_DUMP"])
             else:
@@ -70,7 +76,7 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             stats["loop_wall_s"] = round(time.monotonic() - loop_started, 4)
         else:
             node = build.make_controller_node(role, cfg, db)
-            link = open_link({b: cfg.bus_spec(b) for b in node.buses})
+            link = open_link({b: cfg.bus_spec(b) for b in node.buses}, node=role)
             announce()
             try:
                 engine.run_controller(node, link, cfg.realtime, lambda: stop["flag"], stats)
@@ -101,9 +107,23 @@ def run_node(role: str, cfg: RunConfig, announce=lambda: None) -> dict:
             link.close(HOST_LINGER_S if node is not None and node.stop_sent and not stop["flag"] else STOP_LINGER_S)
         elif link is not None:
             link.close()
-        if out.is_dir():
+        if out.is_dir() and link is not None:      # connected: a node that never was leaves no stats file
             stats_path(out, role).write_text(json.dumps(stats, indent=2))
     return stats
+
+
+NODE_PIDS_ENV = "ABS_HIL_NODE_PIDS"   # role:pid,... of the nodes a hosting plant waits for (set by the launcher)
+
+
+def expected_nodes(roles: list[str]) -> dict[str, int | None]:
+    """The nodes a hosting plant waits for: its run's roles, each with the pid the launcher started it with
+    (ABS_HIL_NODE_PIDS, role:pid,...), or any pid for a role the launcher did not name."""
+    pids = {}
+    for item in os.environ.get(NODE_PIDS_ENV, "").split(","):
+        role, sep, pid = item.partition(":")
+        if sep and pid.isdigit():
+            pids[role] = int(pid)
+    return {role: pids.get(role) for role in roles}
 
 
 PROGRESS_ENV = "ABS_HIL_PROGRESS_LINES"   # set by the launcher: the plant writes "t <ticks>" lines on stdout
@@ -182,7 +202,7 @@ def main(argv: list[str]) -> int:
     except user_error_types() as exc:
         print(f"{role}: error: {exc}", file=sys.stderr)
         return 2
-    except (BusFailure, TimeoutError) as exc:
+    except (BusFailure, TimeoutError, build.LawFailed) as exc:
         print(f"{role}: {exc}", file=sys.stderr)
         return 1
     except Exception as exc:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from tools.frames import TICK_MESSAGES, BusDatabase, Frame, RxValidator
+from tools.frames import BASE_PERIOD_MS, TICK_MESSAGES, BusDatabase, Frame, RxValidator
 
 ALL_RECEIVERS = ("ABS", "EMA", "PLANT", "MOTOR_DRIVE")
 CSV_FLUSH_ROWS = 500
@@ -27,6 +27,7 @@ CSV_FLUSH_ROWS = 500
 # tools take for "no time"; the same for every run, so the logs stay byte-identical. signals.csv, plant.csv and
 # the bus load keep simulated time from 0. Real-time logs carry the wall clock.
 LOG_EPOCH_S = 946_684_800.0
+TICK_S = BASE_PERIOD_MS / 1000.0
 
 
 def _segment_format(codec):
@@ -54,8 +55,7 @@ class SignalTap:
             secoc = SecocRx(db, secoc_keys, list(pdus))
             carriers = {p.carrier.frame_id: p.authentic.frame_id for p in pdus.values() if not p.in_frame}
         self.rx = RxValidator(db, ALL_RECEIVERS, secoc=secoc)
-        self.codecs = [c for c in sorted(db.by_id.values(), key=lambda c: c.frame_id)
-                       if c.name not in TICK_MESSAGES.values()]
+        self.codecs = [c for c in db.cyclic if c.name not in TICK_MESSAGES.values()]   # not ISO-TP/XCP payloads
         self.columns = [f"{c.name}.{s}" for c in self.codecs for s in c.signal_names + ("Counter",) * c.e2e]
         self._slot = {c.frame_id: i for i, c in enumerate(self.codecs)}
         self._formats = [_segment_format(c) for c in self.codecs]
@@ -99,7 +99,8 @@ class SignalTap:
 
 class RunRecorder:
     def __init__(self, db: BusDatabase, log_path: Path | None, signals_path: Path | None, truth_path: Path | None,
-                 log_channels: dict[str, str], secoc_keys: dict | None, metrics=None, busload: bool = True) -> None:
+                 log_channels: dict[str, str], secoc_keys: dict | None, metrics=None, busload: bool = True,
+                 truth_every: int = 1, host_watch: bool = False) -> None:
         from plant_sim import CSV_COLUMNS
 
         if log_path is not None:
@@ -120,11 +121,17 @@ class RunRecorder:
             self._truth.write(",".join(CSV_COLUMNS) + "\n")
             # Time to the microsecond, the rest to 9 significant digits (far below sensor resolution)
             self._truth_format = ",".join(["%.6f"] + ["%.9g"] * (len(CSV_COLUMNS) - 1)) + "\n"
+        self._truth_every = truth_every               # plant.csv: every truth row, or every n-th (a light run)
         self._truth_rows: dict[int, tuple] = {}     # tick -> truth row, until its signals row is taken
         self._rows: list[tuple] = []                # (tick, p_cmd, i_cmd) of signals rows awaiting their truth row
         self._ticks: list[tuple] = []               # lockstep ticks not yet drained
         self._truth_lines: list[str] = []
         self._csv_lines: list[str] = []
+        self.watch = None
+        if host_watch:                              # real time: stalls of the host and FAILSAFE episodes
+            from tools.hoststall import HostWatch
+
+            self.watch = HostWatch(db)
         self.load = None
         if busload:
             from tools.busload import LoadMeter
@@ -143,7 +150,10 @@ class RunRecorder:
         """Real time: frames for bus.log in arrival order with their timestamps (own: sent by the plant); in
         lockstep (the late frames after the stop tick) simulated stamps, logged `log_offset` later."""
         log, load, channels, feed = self.log, self.load, self.channels, self.tap.feed
+        watch = None if own else self.watch
         for frame, t in zip(frames, stamps):
+            if watch is not None:
+                watch.frame(frame.arbitration_id, t, self.tap.tick * TICK_S)
             if log is not None:
                 log.write(frame, channels.get(frame.bus, frame.bus), t + log_offset, is_rx=not own)
             if load is not None:
@@ -180,22 +190,24 @@ class RunRecorder:
         if self._signals is not None:
             self._csv_lines.append(line)
         self.rows += 1
+        if self.watch is not None:
+            self.watch.mode(tap.tick * TICK_S, tap.physical("ABS_STATUS", "Mode"), tap.physical("AIRCRAFT_SPEED", "Vx"))
         self._rows.append((tap.tick, tap.physical("PRESSURE_CMD", "PressureCmd"),
-                           tap.physical("MOTOR_CMD", "CurrentCmd")))
+                           tap.physical("MOTOR_CMD", "CurrentCmd"), tap.physical("ABS_STATUS", "Mode")))
 
     def _pair(self) -> None:
         """Each tick's truth row meets the commands of the same tick's signals row, in order."""
         rows, truths = self._rows, self._truth_rows
         done = 0
-        for tick, p_cmd, i_cmd in rows:
+        for tick, p_cmd, i_cmd, abs_mode in rows:
             row = truths.pop(tick, None)
             if row is None:
                 break                                # this tick's truth row is not in yet
             done += 1
-            if self._truth is not None:
+            if self._truth is not None and tick % self._truth_every == 0:
                 self._truth_lines.append(self._truth_format % row)
             if self.metrics is not None:
-                self.metrics.add(row, p_cmd, i_cmd)
+                self.metrics.add(row, p_cmd, i_cmd, abs_mode)
         if done:
             del rows[:done]
 
@@ -227,6 +239,8 @@ class RunRecorder:
                "monitor_rejected_by_reason": {k: v for k, v in self.tap.rx.rejected_by_reason().items() if v}}
         if self.metrics is not None:
             out["metrics"] = self.metrics.result(dt)
+        if self.watch is not None:
+            out["host_watch"] = self.watch.results(self.tap.tick * TICK_S)
         if self.load is not None:
             out["bus_load"] = {bus: {k: e[k] for k in ("frames", "bits", "duration_s", "load")}
                                for bus, e in self.load.result().items()}

@@ -1,11 +1,9 @@
 """`abs-hil bus-server PATH`: the default bus's relay on a Unix socket, for nodes started by hand."""
 from __future__ import annotations
 
-import os
-import socket
-import stat
 from pathlib import Path
 
+from tools.cli.busopts import check_socket_path
 from tools.errors import UserError
 
 
@@ -19,21 +17,7 @@ def run(args) -> int:
     from tools.busserver import serve
 
     path = Path(args.path)
-    if path.is_symlink() or path.exists():
-        if path.is_symlink() or not stat.S_ISSOCK(path.lstat().st_mode):
-            raise UserError(f"{path} exists and is not a socket: pick another path (the bus server removes only "
-                            "a stale socket of its own)")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.connect(str(path))
-        except OSError:
-            os.unlink(path)          # a stale socket left by a dead server
-        else:
-            raise UserError(f"bus socket {path} is in use by a running server: pick another path or stop it")
-        finally:
-            probe.close()
-    if not path.parent.is_dir():
-        raise UserError(f"folder {path.parent} does not exist: pick a socket path in an existing folder")
+    check_socket_path(path)
     def announce() -> None:
         print(f"default bus serving on {path} (Ctrl-C stops), channels brake and actuator; nodes use "
               f"-i abs_hil_local --bus-kwargs socket={path}, e.g. `abs-hil node abs -i abs_hil_local "

@@ -21,6 +21,9 @@ def add_subparser(subparsers) -> None:
                         help="scenarios run in parallel (default: the file's [campaign] workers, else the cores)")
     parser.add_argument("--resume", action="store_true",
                         help="keep the finished scenarios of a previous run into --out and run only the rest")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out may hold earlier work: empty it once every check has passed (otherwise that is an "
+                             "error; --resume continues it instead)")
     parser.add_argument("--recompute", action="store_true",
                         help="with the finished scenarios of --out: recompute their metrics and criteria from their "
                              "run folders (after a change of criteria or metric definitions); runs the rest")
@@ -37,7 +40,7 @@ def run(args) -> int:
     from tools.campaign.runner import run_campaign
     from tools.campaign.spec import load_campaign
 
-    camp = load_campaign(args.file)
+    camp = load_campaign(args.file, note=lambda text: print(f"campaign: {text}", file=sys.stderr))
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: give 1 or more")
     if args.only:
@@ -55,20 +58,42 @@ def run(args) -> int:
         raise UserError(f"--scheduler {args.scheduler}: give a Dask scheduler address like tcp://127.0.0.1:8786")
     from tools.progress import resume_hint, writable_folder
 
+    prepare_out(args)
     writable_folder(args.out)
     with resume_hint(f"abs-hil campaign {args.file} --out {args.out} --resume", args.debug):
         summary = run_campaign(camp, args.out, workers=args.workers, resume=args.resume, scheduler=args.scheduler,
                                progress=not (args.no_progress or args.quiet), only=args.only,
                                recompute=args.recompute)
+    from tools.campaign.report import _failed, margin_lines
+
     c = summary["counts"]
+    rate = f", {summary['scenarios_per_min']:.1f} scenarios/min" if summary.get("scenarios_per_min") else ""
     print(f"campaign {summary['campaign']}: {summary['total']} scenarios, {c['pass']} pass, {c['fail']} fail, "
           f"{c['error']} error{' (interrupted: continue with --resume)' if summary['interrupted'] else ''}; "
-          f"{summary['wall_s']:.1f} s")
+          f"{summary['wall_s']:.1f} s wall ({summary['scenarios_run']} run{rate})")
     for r in summary["scenarios"]:
         if r["status"] != "pass":
-            from tools.campaign.report import _failed
-
             print(f"  {r['status']}: {r['id']}: {_failed(r)}  [{os.path.join(args.out, r['folder'])}]")
+    lines = margin_lines(summary)
+    if lines:
+        print("worst margins:")
+        for line in lines:
+            print(f"  {line}")
     print(f"reports in {args.out}/: summary.json, report.md, report.html, junit.xml")
     sys.stdout.flush()
     return summary["exit_code"]
+
+
+def prepare_out(args) -> None:
+    """--out of a campaign or the paper, after its other checks (tools/outdir.py): earlier work is continued
+    (--resume, --recompute) or replaced (--overwrite), else refused."""
+    from pathlib import Path
+
+    from tools.outdir import check_out, clear_out
+
+    if args.overwrite and (args.resume or args.recompute):
+        raise UserError("--overwrite starts afresh and --resume/--recompute continue the earlier work: "
+                        "give one of them")
+    if check_out(Path(args.out), args.overwrite or args.resume or args.recompute,
+                 keep_going=", or --resume to continue it") and args.overwrite:
+        clear_out(Path(args.out))

@@ -34,6 +34,7 @@ def add_subparser(subparsers) -> None:
     parser.add_argument("--plant-config", help="TOML file of plant parameter overrides")
     parser.add_argument("--ema-calibration", help="EMA calibration TOML (default calibration/ema.toml)")
     busopts.add_run_args(parser)
+    busopts.add_bus_socket_arg(parser)
     parser.set_defaults(func=run)
 
 
@@ -44,21 +45,40 @@ def run(args) -> int:
         raise UserError(f"unknown EMA controller '{','.join(unknown)}': use one or more of {', '.join(EMA_VARIANTS)}")
     if args.low < 0 or args.high <= args.low:
         raise UserError(f"--low {args.low} and --high {args.high} must satisfy 0 <= low < high (kg)")
+    base = Path(busopts.out_folder(args))
+    cfgs = {v: RunConfig(out=str(base / v if len(variants) > 1 else base), mode="ema-bench", duration=args.duration,
+                         realtime=args.realtime, ema_variant=v, signal=args.signal, freq=args.freq, low=args.low,
+                         high=args.high, plant_config=args.plant_config, ema_calibration=args.ema_calibration,
+                         log_name=args.log_name, tick_timeout_s=args.tick_timeout, bus_socket=args.bus_socket)
+            for v in variants}
+    checked = {}
+    if len(variants) > 1:
+        # OUT holds one folder per controller: every run's checks before OUT (an earlier bench) is emptied
+        from tools.launcher import preflight
+        from tools.outdir import check_out, clear_out
+
+        empty = check_out(base, args.overwrite or args.out is None, subfolders=EMA_VARIANTS)
+        for v, cfg in cfgs.items():
+            checked[v] = busopts.check(cfg, args)
+            if empty:
+                preflight(cfg)
+        if empty:
+            clear_out(base)
     code = 0
     results = {}
-    for variant in variants:
-        out = Path(busopts.out_folder(args)) / variant if len(variants) > 1 else Path(busopts.out_folder(args))
-        cfg = RunConfig(out=str(out), mode="ema-bench", duration=args.duration, realtime=args.realtime,
-                        ema_variant=variant, signal=args.signal, freq=args.freq, low=args.low,
-                        high=args.high, plant_config=args.plant_config, ema_calibration=args.ema_calibration,
-                        log_name=args.log_name, tick_timeout_s=args.tick_timeout)
-        code = max(code, busopts.execute(cfg, copy.copy(args)))
-        results[variant] = json.loads((out / "summary.json").read_text())
+    for variant, cfg in cfgs.items():
+        code = max(code, busopts.execute(cfg, copy.copy(args), checked.get(variant)))
+        results[variant] = json.loads((Path(cfg.out) / "summary.json").read_text())
     window = next(iter(results.values())).get("metrics_window_s") or [1.0, args.duration]
     print(f"{args.signal} {args.freq:g} Hz {args.low:g}-{args.high:g} kg, metrics from {window[0]:g} s to "
           f"{window[1]:g} s:")
     width = max(len(k) for k in METRICS) + 1
     print(f"  {'metric':<{width}}" + "".join(f"{v:>15}" for v in variants))
     for key in METRICS:
-        print(f"  {key:<{width}}" + "".join(f"{results[v].get(key, float('nan')):>15.4g}" for v in variants))
+        print(f"  {key:<{width}}" + "".join(f"{_value(results[v].get(key)):>15}" for v in variants))
     return code
+
+
+def _value(v) -> str:
+    """A metric of the table; n/a where it is undefined for the run (null in summary.json, docs/campaigns.md)."""
+    return "n/a" if v is None else f"{v:.4g}"

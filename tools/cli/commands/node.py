@@ -3,11 +3,15 @@
 Start the controller nodes first and the plant last: the plant owns time and starts it.
 On the default bus, first start a server with `abs-hil bus-server PATH` and pass
 `-i abs_hil_local --bus-kwargs socket=PATH` to every node (its channels are brake and actuator).
+Nodes of one run may share `--out`: the plant's files there are the plant's to check (and, with --overwrite, to
+clear); a controller refuses only its own earlier `node-ROLE.json` / `nvm-ROLE.json` without --overwrite.
 `--abs-law FILE.py:CLASS` runs your own control law in the ABS node (README: replace a node with your own).
 """
 from __future__ import annotations
 
 import json
+import sys
+from functools import partial
 from pathlib import Path
 
 from tools.cli import busopts
@@ -29,8 +33,10 @@ def add_subparser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from tools.launcher import prepare_out
-    from tools.nodes.process import run_node
+    from tools.diag.nvm import nvm_path
+    from tools.nodes.process import run_node, stats_path
+    from tools.outdir import check_out, check_shared_out, clear_out, remove_files
+    from tools.progress import writable_folder
 
     if args.mil:
         raise UserError("--mil runs all nodes in one process: use `abs-hil run --mil`")
@@ -46,8 +52,28 @@ def run(args) -> int:
         raise UserError("a node alone needs a running bus: start `abs-hil bus-server /tmp/abs-hil.sock` and pass "
                         "-i abs_hil_local --bus-kwargs socket=/tmp/abs-hil.sock, or use -i socketcan -c vcan0")
     cfg.validate()
-    prepare_out(Path(cfg.out))
+    out = Path(cfg.out)
+    if args.role == "plant":
+        # the plant owns the folder; its recorder opens these before it connects: kept when emptying
+        recording = (cfg.log_name, "signals.csv", "plant.csv")
+        connected = partial(clear_out, out, keep=recording) if check_out(out, args.overwrite) else lambda: None
+    else:
+        # a controller shares it with the plant started after it: only its own stats and NVM are its to check
+        stale = check_shared_out(out, (stats_path(out, args.role), nvm_path(out, args.role)), args.overwrite)
+        connected = partial(remove_files, stale)
+    writable_folder(str(out))
+
     print(f"{args.role}: waiting on {', '.join(s['channel'] for s in cfg.buses.values())} (Ctrl-C stops)", flush=True)
-    stats = run_node(args.role, cfg)
+    stats = run_node(args.role, cfg, connected)
     print(json.dumps({k: v for k, v in stats.items() if not isinstance(v, dict)}))
+    lost = stats.get("lost_nodes") or []
+    if lost:
+        from tools.nodes.plant_node import LOST_AFTER_MISSES
+
+        them = "them" if len(lost) > 1 else "it"
+        print(f"plant: lost {' and '.join(lost)} (no answer {LOST_AFTER_MISSES} ticks in a row; "
+              f"{stats.get('deadline_misses', 0)} deadline misses): the run went on without {them}; start the "
+              "controller nodes first and the plant last, and keep them running", file=sys.stderr)
+        return 1
     return 0
+

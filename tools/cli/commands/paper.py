@@ -22,6 +22,9 @@ def add_subparser(subparsers) -> None:
     parser.add_argument("--processes", action="store_true",
                         help="the eight figure runs as separate processes over the default bus (slower)")
     parser.add_argument("--resume", action="store_true", help="keep finished runs of a previous --out")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out may hold earlier work: empty it once every check has passed (otherwise that is an "
+                             "error; --resume continues it instead)")
     parser.add_argument("--recompute", action="store_true",
                         help="keep finished runs of --out, recompute their metrics, redraw figures and table")
     parser.add_argument("--quick", action="store_true",
@@ -34,6 +37,7 @@ def add_subparser(subparsers) -> None:
 
 def run(args) -> int:
     from tools.campaign.paper import run_paper
+    from tools.cli.commands.campaign import prepare_out
     from tools.progress import require_module, resume_hint, writable_folder
 
     if args.mil and args.processes:
@@ -41,6 +45,7 @@ def run(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: give 1 or more")
     require_module("matplotlib", "the paper's figures")
+    prepare_out(args)
     writable_folder(args.out)
     t0 = time.monotonic()
     with resume_hint(f"abs-hil paper --out {args.out} --resume", args.debug):

@@ -34,6 +34,7 @@ def add_subparser(subparsers) -> None:
                    help="simulated time, s (default: until standstill, at most the config's t_max)")
     p.add_argument("--dt", type=float, default=None, help="plant step, s (default: the config's dt, 0.001)")
     p.add_argument("--out", metavar="FILE.csv", default=None, help="write the truth trace as CSV")
+    p.add_argument("--overwrite", action="store_true", help="--out may be an existing file: replace it")
     p.add_argument("--every", type=int, default=1, help="write every N-th step to the CSV (default 1)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (noise is off by default)")
     p.add_argument("--dump-config", action="store_true", help="print the effective configuration as TOML and exit")
@@ -68,6 +69,10 @@ def run(args) -> int:
         profile = pilot.from_csv(args.pressure_profile, column=None)
     else:
         profile = pilot.constant(0.0 if args.pressure is None else args.pressure)
+    if args.out:
+        from tools.outdir import check_out_file
+
+        check_out_file(args.out, args.overwrite)
 
     plant = Plant(cfg, v0=args.speed, seed=args.seed)
     t_end = args.duration if args.duration is not None else cfg.t_max

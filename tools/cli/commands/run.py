@@ -29,12 +29,15 @@ def add_run_args(parser) -> None:
                         "estimated online from a conservative prior (default: the plant's runway, known)")
     add_fault_args(parser)
     busopts.add_run_args(parser)
+    busopts.add_bus_socket_arg(parser)
 
 
 def add_fault_args(parser) -> None:
     parser.add_argument("--faults", help="TOML file of [[faults]] tables (docs/failsafe.md)")
     parser.add_argument("--secoc-keys", help="SecOC key file (default keys/secoc_test_keys.toml: TEST keys)")
     parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and fault draws")
+    parser.add_argument("--nvm-from", metavar="DIR", help="start the ECUs' fault memories (NVM) from an earlier run's "
+                        "nvm-abs.json / nvm-ema.json (a power cycle; docs/diagnostics.md)")
 
 
 def add_scenario_args(parser) -> None:
@@ -65,7 +68,8 @@ def run(args) -> int:
         plant_config=args.plant_config,
         abs_calibration=args.abs_calibration, ema_calibration=args.ema_calibration,
         log_name=args.log_name, tick_timeout_s=args.tick_timeout, faults=load_faults_file(args.faults),
-        secoc_keys=args.secoc_keys, seed=args.seed, abs_law=args.abs_law, ema_law=args.ema_law)
+        secoc_keys=args.secoc_keys, seed=args.seed, abs_law=args.abs_law, ema_law=args.ema_law,
+        bus_socket=args.bus_socket, nvm_seed=nvm_seed(args.nvm_from))
     if cfg.faults and args.mil:
         from tools.mil import check_mil_faults
 
@@ -79,6 +83,15 @@ def run(args) -> int:
             for line in report_lines(json.loads(summary_path.read_text())):
                 print(line)
     return code
+
+
+def nvm_seed(folder: str | None) -> dict | None:
+    """The NVM images of --nvm-from (read now: --out may be the same folder, emptied by --overwrite)."""
+    if not folder:
+        return None
+    from tools.diag.nvm import load_folder
+
+    return load_folder(folder)
 
 
 def pilot_points(path: str | None) -> list | None:

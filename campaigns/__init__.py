@@ -1,0 +1,1 @@
+"""Package data: the shipped campaigns (installed as abs_hil_data.campaigns; tools/datafiles.py)."""

@@ -1,0 +1,1 @@
+"""Package data: the bench's DBC (installed as abs_hil_data.dbc; tools/datafiles.py)."""

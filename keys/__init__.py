@@ -1,0 +1,1 @@
+"""Package data: the SecOC TEST keys (installed as abs_hil_data.keys; tools/datafiles.py)."""
