@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -111,21 +112,40 @@ def run_block(clone: Path, script: str, timeout: float, env: dict | None = None)
         try:
             proc.wait(timeout=timeout)
         finally:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            end_session(proc.pid)
             proc.wait()
         out.seek(0)
         err.seek(0)
         return subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
 
 
+def end_session(pgid: int, grace_s: float = 3.0) -> None:
+    """What a block's session still runs is asked to stop (SIGTERM, as the block's own `kill` does), then killed
+    after `grace_s`: a SIGKILL at once would cut short a server's exit that the block's last line began (the bus
+    server's socket would stay behind in /tmp)."""
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 0.0)):
+        try:
+            os.killpg(pgid, sig)
+        except ProcessLookupError:
+            return
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(pgid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.05)
+
+
 def check_block(clone: Path, first: str, script: str, timeout: float = 3600) -> None:
+    sockets = [Path(m) for m in re.findall(r"/tmp/[\w.-]+\.sock", script)]
+    new_sockets = [s for s in sockets if not s.exists()]
     proc = run_block(clone, script, timeout)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, f"README block `{first}` exited {proc.returncode}:\n{out[-3000:]}"
     assert "Traceback" not in out, out[-3000:]
+    left = [str(s) for s in new_sockets if s.exists()]
+    assert not left, f"README block `{first}` left its socket(s) behind: {left}"
     files, texts = OUTPUTS[first]
     missing = [f for f in files if not (clone / f).is_file() or not (clone / f).stat().st_size]
     assert not missing, f"README block `{first}` left no {missing}:\n{out[-2000:]}"

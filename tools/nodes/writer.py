@@ -79,11 +79,13 @@ class RecorderPipe:
         if self._ticks % BATCH_TICKS == 0:
             self._send()
 
+    # Frames cross the pipe as plain tuples: pickle takes a NamedTuple through a Python call each (__getnewargs__),
+    # which made the batches 4x dearer, about 7 us of the loop's ~130 us per tick in MIL (benchmarks/bench_bus.py).
     def lockstep_tick(self, tick: int, t_own: float, own, t_replies: float, replies) -> None:
-        self._items.append((2, t_own, own, t_replies, replies))
+        self._items.append((2, t_own, own, t_replies, [tuple(f) for f in replies]))
 
     def frames(self, frames, stamps, own: bool, log_offset: float = 0.0) -> None:
-        self._items.append((3, frames, list(stamps), own, log_offset))
+        self._items.append((3, [tuple(f) for f in frames], list(stamps), own, log_offset))
 
     def drain(self) -> None:
         """Nothing to do here: the writer drains as batches arrive."""
@@ -146,6 +148,7 @@ def main() -> int:
     spec = pickle.loads(_read_exact(stream, _LEN.unpack(head)[0]))
     dt = spec.pop("dt")
     rec = RunRecorder(BusDatabase.shared(spec.pop("dbc")), **spec)
+    new_frame = tuple.__new__              # the plant's plain tuples back to Frames
     try:
         while True:
             head = _read_exact(stream, _LEN.size)
@@ -159,9 +162,9 @@ def main() -> int:
                 if kind == 1:
                     rec.truth(item[1], item[2])
                 elif kind == 2:
-                    rec.lockstep_tick(0, item[1], item[2], item[3], item[4])
+                    rec.lockstep_tick(0, item[1], item[2], item[3], [new_frame(Frame, f) for f in item[4]])
                 else:
-                    rec.frames(item[1], item[2], item[3], item[4])
+                    rec.frames([new_frame(Frame, f) for f in item[1]], item[2], item[3], item[4])
             rec.drain()
     finally:
         rec.close()
