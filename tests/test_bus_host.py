@@ -197,10 +197,12 @@ def test_a_plant_on_a_bus_server_knows_its_nodes_and_listeners_see_only_frames(b
         late.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
         late.shutdown()
         deadline = time.monotonic() + 5.0
+        got = []
         while ("abs", os.getpid()) in plant._bus.nodes and time.monotonic() < deadline:
-            plant.recv(0.05)
+            got += plant.recv(0.05)
         assert plant.wait_for_nodes({"abs": None}, 0.2) == ["abs"], "a node that left still counts"
-        assert [(f.arbitration_id, f.data) for f in plant.recv(0.0)] in ([], [(0x123, b"\x01")])
+        got += plant.recv(0.0)
+        assert [(f.arbitration_id, f.data) for f in got] == [(0x123, b"\x01")]    # once, before the node left
         assert received(listener) == [(0x123, b"\x01")]          # the frame, and no roster record
     finally:
         for bus in (early, listener):

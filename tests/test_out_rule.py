@@ -69,12 +69,14 @@ def test_a_folder_of_other_files_is_never_used_even_with_overwrite(abs_hil, tmp_
     refused(abs_hil, mine, *command, "--out", mine, "--overwrite", needle="holds no earlier abs-hil output")
 
 
-@pytest.mark.parametrize("bad", [["--abs-calibration", "{bad}"], ["--runway", "dry,300:icy,200:dry"],
-                                 ["--abs-law", "{bad}:Law"]], ids=["calibration", "runway", "law"])
-def test_overwrite_deletes_nothing_before_every_check_has_passed(abs_hil, earlier, tmp_path, bad):
+@pytest.mark.parametrize("bad, needle", [(["--abs-calibration", "{bad}"], "is not valid TOML"),
+                                         (["--runway", "dry,300:icy,200:dry"], "increasing distances"),
+                                         (["--abs-law", "{bad}:Law"], "importing")],
+                         ids=["calibration", "runway", "law"])
+def test_overwrite_deletes_nothing_before_every_check_has_passed(abs_hil, earlier, tmp_path, bad, needle):
     (tmp_path / "bad.toml").write_text("[[\n")
     argv = [a.format(bad=tmp_path / "bad.toml") for a in bad]
-    refused(abs_hil, earlier, "run", "--mil", "--out", earlier, "--overwrite", *argv, needle="")
+    refused(abs_hil, earlier, "run", "--mil", "--out", earlier, "--overwrite", *argv, needle=needle)
 
 
 def test_node_with_overwrite_keeps_the_earlier_work_when_its_bus_fails(abs_hil, earlier, tmp_path):

@@ -40,6 +40,7 @@ def test_a_measurement_reads_the_last_output_and_state():
     outputs = {"ABS_STATUS": {"Slip": 10_000, "Mode": 1}}
     assert read(table["ABS_STATUS.Slip"], State(), outputs) == 10_000
     assert read(table["PRESSURE_CMD.PressureCmd"], State(), outputs) == 0       # not sent yet
+    assert read(table["state.mode"], State(), outputs) == 1
 
 
 def _with_calibration(ecu):
@@ -79,9 +80,10 @@ def test_every_state_variable_is_a_measurement_the_state_holds(ecu):
     assert {f"state.{s}" for s in slots} <= names, "a state variable without a measurement"
     for m in table.measurements:
         if m.source[0] == "state":
-            value = read(m, state, {})
-            assert isinstance(value, int)
-            assert m.physical(1) == 2.0 ** -m.frac
+            value = read(m, state, {})       # what an UPLOAD of its m.size bytes must carry without loss
+            bits = 8 * m.size
+            lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if m.signed else (0, (1 << bits) - 1)
+            assert lo <= value <= hi, (m.name, value, m.size, m.signed)
 
 
 def test_existing_addresses_stay():

@@ -166,6 +166,11 @@ def test_seeds_differ_and_keys_are_the_published_algorithm():
         view.now += 7
         seeds.add(ask(srv, st, view, "27 01"))
     assert len(seeds) == 5
+    # docs/diagnostics.md: key = ((seed XOR secret) rotated left by 11 bits + 0x9E3779B9) mod 2^32
+    for ecu, secret in (("abs", 0x41425331), ("ema", 0x454D4131)):
+        for seed in (0, 0x12345678, 0xFFFFFFFF, 0x80000001):
+            x = seed ^ secret
+            assert security_key(seed, ecu) == ((((x << 11) | (x >> 21)) & 0xFFFFFFFF) + 0x9E3779B9) % 2 ** 32
     assert security_key(0x12345678, "ema") != security_key(0x12345678, "abs")
 
 

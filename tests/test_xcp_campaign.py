@@ -64,7 +64,7 @@ def test_a_row_that_calibrates_mid_stop_is_byte_identical_twice(tmp_path):
 ])
 def test_bad_steps_are_refused_on_load(step, message):
     text = f'[[scenario]]\nid = "x"\nduration = 10.0\n[[scenario.calibrate]]\n{step}\n'
-    import tomllib
+    from tools.tomlio import loads_toml       # tomllib, or tomli on Python 3.10
 
     with pytest.raises(CampaignError, match=message):
-        parse_campaign(tomllib.loads(text), "c.toml")
+        parse_campaign(loads_toml(text), "c.toml")

@@ -144,7 +144,7 @@ def test_random_commands_never_crash_the_slave(tmp_path_factory, frames):
     exchange(node, 0, pad(xcp.CONNECT, 0))
     for i, data in enumerate(frames):
         for answer in exchange(node, 2 + 2 * i, data):
-            assert len(answer) == 8 and answer[0] in (xcp.PID_RES, xcp.PID_ERR) or answer[0] < 0xFC
+            assert len(answer) == 8 and (answer[0] in (xcp.PID_RES, xcp.PID_ERR) or answer[0] < 0xFC)
     assert node.stats()["xcp"]["commands"] >= len(frames)
 
 

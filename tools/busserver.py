@@ -90,11 +90,6 @@ class BusRelay:
         self._targets: list[_Client] = []       # who may receive a client's records: the clients and the host
         self._update_targets()
 
-    @property
-    def members(self) -> int:
-        """Clients past their hello."""
-        return sum(1 for c in self.clients.values() if c.hello_done)
-
     def nodes(self) -> list[tuple[str, int | None]]:
         """(role, pid) of the clients that joined as bench nodes (the others are listeners)."""
         return [(c.role, c.pid) for c in self.clients.values() if c.hello_done and c.role is not None]

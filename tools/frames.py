@@ -206,9 +206,6 @@ def _enum_attribute(message, name: str) -> str | None:
     return None
 
 
-SERVICE_KINDS = ("UdsPhysicalRequest", "UdsResponse", "UdsFunctionalRequest", "XcpCmd", "XcpRes", "XcpBroadcast")
-
-
 class BusDatabase:
     """The DBC, loaded once per process. `sent_by`/`received_by` are a node's cyclic signal messages (its control
     loop's contract); the transport frames of its ECU services (UDS, XCP) are `services_of`."""
@@ -246,7 +243,7 @@ class BusDatabase:
                       key=lambda c: c.frame_id)
 
     def services_of(self, node: str, kind: str | None = None) -> list[MessageCodec]:
-        """The ECU-service frames `node` sends or receives (of one `kind` of SERVICE_KINDS, if given)."""
+        """The ECU-service frames `node` sends or receives (of one `kind`, the DBC's EcuService value, if given)."""
         return sorted((c for c in self.by_id.values() if c.service is not None and (kind is None or c.service == kind)
                        and (node in c.senders or node in c.receivers)), key=lambda c: c.frame_id)
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from tools.errors import UserError
 from tools.frames import BusDatabase
+from tools.lifecycle import interrupt_on_stop_signals, restore_signals
 from tools.scenario import RunConfig
 
 # How long a node may take to import and open its buses (Python is ~10x slower in the test VM).
@@ -254,7 +255,7 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     failure: str | None = None
     interrupted = False
     started = time.monotonic()
-    previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    previous = interrupt_on_stop_signals()
     follower = None
     try:
         for role in list(cfg.controller_roles) + list(extra_roles):
@@ -279,8 +280,7 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_signals(previous)
         _stop_all(nodes)
         if server is not None:
             server.stop()
@@ -292,10 +292,6 @@ def launch(cfg: RunConfig, start_server: bool, extra_roles=(), node_class=None, 
     exit_codes = {n.role: n.proc.returncode for n in nodes}
     extra = {"realtime_setup": {"server": server.realtime_setup}} if server is not None and server.realtime_setup else {}
     return finish_run(cfg, out, wall, "multi-process", exit_codes, failure, interrupted, extra), exit_codes
-
-
-def raise_interrupt(_signum, _frame):
-    raise KeyboardInterrupt
 
 
 def _watch(nodes: list[NodeProcess]) -> str | None:

@@ -38,3 +38,22 @@ def die_with_parent(sig: int = signal.SIGTERM) -> None:
             pass
     if str(os.getppid()) != parent:
         os.kill(os.getpid(), sig)
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+def raise_interrupt(_signum, _frame):
+    raise KeyboardInterrupt
+
+
+def interrupt_on_stop_signals() -> dict:
+    """From now on a stop signal (SIGTERM, SIGHUP) ends the work like Ctrl-C: the run so far is closed and
+    summarised, its log kept. Returns the handlers it replaced, for `restore_signals` (before the clean-up, so that
+    a second signal cannot cut it short)."""
+    return {sig: signal.signal(sig, raise_interrupt) for sig in STOP_SIGNALS}
+
+
+def restore_signals(previous: dict) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 import os
 import resource
-import signal
 import time
 from pathlib import Path
 
 from tools.frames import BASE_PERIOD_MS, BUSES, BusDatabase
-from tools.launcher import finish_run, preflight, prepare_out, raise_interrupt
+from tools.launcher import finish_run, preflight, prepare_out
+from tools.lifecycle import interrupt_on_stop_signals, restore_signals
 from tools.nodes import build, engine
 from tools.scenario import RunConfig
 
@@ -70,7 +70,7 @@ def run_mil(cfg: RunConfig, progress=None, empty_out: bool = False) -> dict:
     failure = failed_role = None
     interrupted = False
     # a stop signal ends the run like Ctrl-C (the launcher's way): closed, summarised, its log kept
-    previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    previous = interrupt_on_stop_signals()
     try:
         virtual = any(spec.get("interface") == "virtual" for spec in cfg.buses.values())
         if virtual:
@@ -96,8 +96,7 @@ def run_mil(cfg: RunConfig, progress=None, empty_out: bool = False) -> dict:
         failed_role = exc.role
         failure = f"node {exc.role}: {exc} at {plant.ticks * BASE_PERIOD_MS / 1000:.3f} s simulated"
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_signals(previous)
         shared = {"pid": os.getpid(), "cpu_time_s": round(time.process_time(), 3),   # one process for all
                   "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "wall_time_s": round(time.monotonic() - started, 3)}

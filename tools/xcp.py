@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from tools.errors import UserError
-from tools.nodes.xcp_slave import can_ids, decode, encode
+from tools.nodes.xcp_slave import can_ids, decode, encode, firmware_make
 
 ECUS = ("abs", "ema")
 RETRIES = 2                 # pyxcp retries a command this often (its default: forever, the XCP standard's)
@@ -125,7 +125,7 @@ def physical(m, data: bytes) -> float | int:
 
 
 def scaled(m, raw: int) -> float | int:
-    return raw if m.frac == 0 else raw / (1 << m.frac)
+    return raw if m.frac == 0 else m.physical(raw)        # an integer stays one (a count, an enumeration)
 
 
 def ecu_symbols(ecu: str, calibration_file: str | None = None):
@@ -137,12 +137,5 @@ def ecu_symbols(ecu: str, calibration_file: str | None = None):
     if ecu not in ECUS:
         raise UserError(f"unknown ECU '{ecu}': use abs or ema")
     cfg = RunConfig(abs_calibration=calibration_file, ema_calibration=calibration_file)
-    if ecu == "abs":
-        from firmware.abs import make_abs as make
-
-        cal = build.abs_calibration(cfg)
-    else:
-        from firmware.ema import make_ema as make
-
-        cal = build.ema_calibration(cfg)
-    return symbol_table(ecu, cal, make), cal
+    cal = build.abs_calibration(cfg) if ecu == "abs" else build.ema_calibration(cfg)
+    return symbol_table(ecu, cal, firmware_make(ecu)), cal

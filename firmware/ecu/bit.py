@@ -73,8 +73,6 @@ def at_rest(inputs) -> bool:
 class Bit:
     """What both tests share: start, preconditions, the status record."""
 
-    record_len = 6
-
     def __init__(self, step_ms: int) -> None:
         self.step_ms = step_ms
 

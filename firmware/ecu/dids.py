@@ -69,13 +69,6 @@ def encode(did: Did, raw: int) -> bytes:
     return (raw & ((1 << (8 * did.size)) - 1)).to_bytes(did.size, "big")
 
 
-def decode(did: Did, data: bytes) -> int:
-    raw = int.from_bytes(data, "big")
-    if did.signed and raw >= 1 << (8 * did.size - 1):
-        raw -= 1 << (8 * did.size)
-    return raw
-
-
 def text(value: str, size: int) -> bytes:
     """A fixed-length ASCII field (padded with spaces, cut to size)."""
     return value.encode("ascii", "replace")[:size].ljust(size, b" ")

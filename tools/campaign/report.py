@@ -214,7 +214,7 @@ def _design_cell(design: dict) -> str:
     return ", ".join(f"{k.replace('plant.', '')}={fmt(v, '{:.4g}')}" for k, v in design.items() if v is not None)
 
 
-def _qualification(summary: dict, out: Path) -> tuple[str, list[str]]:
+def _qualification(summary: dict, out: Path) -> str:
     """The sections a qualification engineer reads first: pass rate, the worst margin per criterion, the worst runs
     with their parameters and links, sensitivity plots of every dispersed parameter (PNG files in OUT/plots/)."""
     esc = html.escape
@@ -245,7 +245,6 @@ def _qualification(summary: dict, out: Path) -> tuple[str, list[str]]:
                      "relative to the criterion's limit).</p><table><tr><th>scenario</th><th>status</th>"
                      "<th>margin</th><th>stop / ideal</th><th>peak slip / λmax</th><th>parameters</th>"
                      "<th>not passed</th></tr>" + "".join(rows) + "</table>")
-    images = []
     try:
         from tools.campaign import plots as pl
 
@@ -256,7 +255,6 @@ def _qualification(summary: dict, out: Path) -> tuple[str, list[str]]:
                          "jump's recovery; limit 1). Red: a failed scenario.</p>")
             for name, fig in figs:
                 rel = _png_file(fig, out, f"sensitivity-{name}", tight=False)
-                images.append(rel)
                 parts.append(f"<figure><img alt='{esc(name)}' src='{esc(rel)}'><figcaption>{esc(name)}</figcaption>"
                              "</figure>")
         traces = []
@@ -264,14 +262,13 @@ def _qualification(summary: dict, out: Path) -> tuple[str, list[str]]:
             fig = pl.trace_figure(out / r["folder"], title=r["id"])
             if fig is not None:
                 rel = _png_file(fig, out, f"trace-{r['slug']}")
-                images.append(rel)
                 traces.append(f"<figure><img alt='{esc(r['id'])}' src='{esc(rel)}'>"
                               f"<figcaption>{esc(r['id'])} ({r['status']})</figcaption></figure>")
         if traces:
             parts.append("<h2>Traces of the worst runs</h2>" + "".join(traces))
     except ImportError:
         parts.append("<p>Plots need matplotlib: pip install 'abs-hil[campaign]'.</p>")
-    return "".join(parts), images
+    return "".join(parts)
 
 
 def _stop_ratio(m: dict):
@@ -300,8 +297,8 @@ def html_report(summary: dict, out: Path) -> str:
                     + "".join(f"<td>{esc(fmt(m.get(k), f))}</td>" for k, _, f in cols)
                     + f"<td>{esc(_failed(r)) if r['status'] != 'pass' else ''}</td></tr>")
     head = "".join(f"<th>{esc(h)}</th>" for _, h, _ in cols)
-    qualification, _images = _qualification(summary, out) if any(r.get("design") for r in summary["scenarios"]) \
-        or summary["total"] > OVERVIEW_MAX else ("", [])
+    qualification = _qualification(summary, out) if any(r.get("design") for r in summary["scenarios"]) \
+        or summary["total"] > OVERVIEW_MAX else ""
     plots = []
     try:
         from tools.campaign import plots as pl

@@ -18,7 +18,7 @@ from typing import Callable, Iterable
 
 from tools.campaign.spec import Campaign, CampaignError, Scenario, fingerprint
 from tools.campaign.worker import SCENARIO_DIR, scenario_dir, write_atomic
-from tools.lifecycle import child_env
+from tools.lifecycle import child_env, interrupt_on_stop_signals, restore_signals
 from tools.progress import CampaignProgress
 
 POLL_S = 0.1
@@ -142,7 +142,7 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
     queue = list(pending)
     running: list[WorkerProc] = []
     interrupted = False
-    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    previous = interrupt_on_stop_signals()
     server = None
     try:
         if len(queue) > workers and os.environ.get("ABS_HIL_FORKSERVER", "1") != "0" and hasattr(os, "fork"):
@@ -180,15 +180,10 @@ def _run_local(pending: list[Scenario], out_root: Path, workers: int, progress: 
             if block.get("complete"):
                 on_result(block)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_signals(previous)
         if server is not None:
             server.close()
     return interrupted
-
-
-def _raise_interrupt(_signum, _frame):
-    raise KeyboardInterrupt
 
 
 # ----------------------------------------------------------------------------- Dask

@@ -179,18 +179,14 @@ def execute(sc: Scenario, out_root: str | Path) -> dict:
     return block
 
 
-def _raise_interrupt(_signum, _frame):
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    from tools.lifecycle import die_with_parent
+    from tools.lifecycle import die_with_parent, raise_interrupt
 
     die_with_parent()                 # a campaign's worker never outlives the campaign runner
     task = json.loads(Path(argv[0]).read_text())
-    signal.signal(signal.SIGTERM, _raise_interrupt)
-    signal.signal(signal.SIGINT, _raise_interrupt)
+    signal.signal(signal.SIGTERM, raise_interrupt)
+    signal.signal(signal.SIGINT, raise_interrupt)
     block = execute(Scenario.from_dict(task["scenario"]), task["out"])
     if block.get("failure") == "interrupted":
         return 130

@@ -134,11 +134,11 @@ class ControllerNode(BusNode):
         # knows is another node's business; unknown ids, extended and error frames always pass, to be counted)
         self.services = list(services or [])
         self._service_of = {fid: svc for svc in self.services for fid in svc.rx_ids}
-        self._service_rx = frozenset(c.frame_id for c in db.services_of(dbc_node) if dbc_node in c.receivers)
+        service_rx = frozenset(c.frame_id for c in db.services_of(dbc_node) if dbc_node in c.receivers)
         self.unserved_frames = 0               # service frames for this ECU that no service of it takes
         self.pre_step = None                   # a service's hook before the control step (a built-in test)
         self.boot_until: int | None = None     # after an ECU reset: silent until this tick
-        self._service_ids = self._service_rx | frozenset(self._service_of)
+        self._service_ids = service_rx | frozenset(self._service_of)
         self.rx_ids = frozenset(self.validator.rx) | frozenset(self.tick_ids) | self._service_ids
         self.state = controller.init()
         self.last_tick_on_bus: dict[str, int] = {}

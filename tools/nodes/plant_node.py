@@ -121,9 +121,6 @@ class PlantNode:
             for fid in client.rx_ids:
                 self._watch.setdefault(fid, []).append(client.on_frame)
         self._resync: set[int] = set()             # expected ids whose counter is taken afresh (a reset node)
-        self._resync_at: dict[int, list] = {}        # restart faults: the tick each node's process leaves
-        for node, first, _end in self._booting:
-            self._resync_at.setdefault(first, []).append(node)
         self.linger_s = linger_s
         self.recorder = recorder
         self._pending: list = []
@@ -184,9 +181,10 @@ class PlantNode:
 
     def begin_tick(self, tick: int) -> list[Outgoing]:
         """The frames of tick k: the sensor frames due, then the tick frames."""
-        if self._resync_at and tick in self._resync_at:
-            for node in self._resync_at[tick]:
-                self._follow_restart(node)
+        if self.restart_ticks and tick in self.restart_ticks:
+            for node, leaving in self.restart_ticks[tick]:
+                if leaving:                          # a restart fault: the node's process leaves at this tick
+                    self._follow_restart(node)
         stop = self.should_stop()
         self.stop_sent = stop
         values = self.sensor_values(tick)

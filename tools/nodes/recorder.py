@@ -190,10 +190,11 @@ class RunRecorder:
         if self._signals is not None:
             self._csv_lines.append(line)
         self.rows += 1
+        mode = tap.physical("ABS_STATUS", "Mode")
         if self.watch is not None:
-            self.watch.mode(tap.tick * TICK_S, tap.physical("ABS_STATUS", "Mode"), tap.physical("AIRCRAFT_SPEED", "Vx"))
-        self._rows.append((tap.tick, tap.physical("PRESSURE_CMD", "PressureCmd"),
-                           tap.physical("MOTOR_CMD", "CurrentCmd"), tap.physical("ABS_STATUS", "Mode")))
+            self.watch.mode(tap.tick * TICK_S, mode, tap.physical("AIRCRAFT_SPEED", "Vx"))
+        self._rows.append((tap.tick, tap.physical("PRESSURE_CMD", "PressureCmd"), tap.physical("MOTOR_CMD", "CurrentCmd"),
+                           mode))
 
     def _pair(self) -> None:
         """Each tick's truth row meets the commands of the same tick's signals row, in order."""
